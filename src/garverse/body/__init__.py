@@ -1,0 +1,1 @@
+"""Body model adapter (anny), skinning, pose sampling and fitting a body to photos."""

@@ -1,0 +1,1 @@
+"""Pure geometry functions (numpy / scipy / torch); no stage logic, no I/O."""

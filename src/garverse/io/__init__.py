@@ -1,0 +1,1 @@
+"""Readers and writers, atomic writes, manifests with schema versions."""
