@@ -1,0 +1,300 @@
+"""Garment programs: style vector + rest-pose body -> vertex positions of a category's template.
+
+One code path for all categories. Each lattice vertex of the panel layout
+(``garverse.garment.layouts``) gets a position from its region's section formula:
+
+- torso / skirt rows: an ellipse around the body's horizontal section at the row's height, plus
+  ease and flare (front panel on the -Y half, back panel on the +Y half; side seams at the ends);
+- sleeve / leg rows: an ellipse around the limb axis, perpendicular to it, plus ease;
+- junctions (the yoke over the shoulders, the armpits, the crotch) are left free and filled by a
+  biharmonic interpolation of their surroundings (minimise ||L x||^2 with the uniform Laplacian),
+  which joins the tubes smoothly without hand-made blending;
+- finally every vertex keeps a clearance from the body (pushed out along the closest body normal)
+  with light Laplacian smoothing in between, so no vertex ends inside the body.
+
+This plays the role of the artists' "deform the category template to the reference" step of
+GarVerseLOD §3.1; the coarse garments it makes are then draped by the cloth simulator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from garverse.garment.layout import BACK, FRONT, PanelTopology
+from garverse.garment.layouts import CATEGORY_DIMS, LayoutDims
+from garverse.garment.measure import BodyMeasurements, Limb, section_frame
+from garverse.geometry.topology import uniform_laplacian
+
+#: Minimum garment-body clearance after the program [m].
+CLEARANCE_M = 0.004
+
+
+@dataclass(frozen=True)
+class ProgramResult:
+    """Positions (V, 3) float64 world metres, and which vertices came from the biharmonic fill."""
+
+    vertices: np.ndarray
+    is_free: np.ndarray
+
+
+def _ellipse(cx, cy, ax, ay, phi, side):
+    """Point on the ellipse at angle phi in [-pi/2, pi/2]; front half at -Y, back at +Y."""
+    sign = np.where(side == FRONT, -1.0, 1.0)
+    return cx + ax * np.sin(phi), cy + sign * ay * np.cos(phi)
+
+
+def _running_max_below(z: np.ndarray, values: np.ndarray, z_top: float) -> np.ndarray:
+    """For each height z_i, max of ``values`` over heights in [z_i, z_top] (garments hang straight)."""
+    order = np.argsort(-z)
+    out = np.empty_like(values)
+    cur = -np.inf
+    for i in order:
+        if z[i] <= z_top:
+            cur = max(cur, values[i])
+            out[i] = cur
+        else:
+            out[i] = values[i]
+    return out
+
+
+def _torso_sections(m: BodyMeasurements, z: np.ndarray, ease: float, z_hang: float, flare: float,
+                    z_flare: float, hang: float) -> np.ndarray:
+    """(N, 4) garment ellipses at heights z: body section + ease, hanging straight below ``z_hang``
+    (blend factor ``hang``), flaring by ``flare`` metres per metre below ``z_flare``."""
+    zq = np.unique(np.round(z, 5))
+    sec = m.section(zq)
+    for k in (2, 3):
+        straight = _running_max_below(zq, sec[:, k], z_hang)
+        sec[:, k] = sec[:, k] + hang * (straight - sec[:, k])
+    sec[:, 2:] += ease
+    drop = np.clip(z_flare - zq, 0.0, None)
+    sec[:, 2:] += flare * drop[:, None]
+    idx = np.searchsorted(zq, np.round(z, 5))
+    return sec[idx]
+
+
+def _limb_ring(limb: Limb, t: np.ndarray, psi: np.ndarray, side: np.ndarray, ease: np.ndarray,
+               hang: float = 0.0) -> np.ndarray:
+    """Points on ellipses around the limb axis at arc lengths t, angle psi in [-pi/2, pi/2]:
+    psi = +pi/2 is the top/outer seam line, -pi/2 the under/inner seam; front half toward -Y.
+    ``hang`` in [0, 1] blends the limb's half-widths toward their running maximum from the root, so
+    loose sleeves and trouser legs fall straight instead of following the calf and forearm."""
+    a = limb.point(t)
+    d = limb.direction(t)
+    e_side, e_front = section_frame(d)
+    hw = limb.half_widths(t)
+    if hang > 0:
+        order = np.argsort(t)
+        straight = np.maximum.accumulate(hw[order], axis=0)
+        hw_sorted = hw[order] + hang * (straight - hw[order])
+        hw = np.empty_like(hw)
+        hw[order] = hw_sorted
+    hw = hw + ease[:, None]
+    sign = np.where(side == FRONT, 1.0, -1.0)
+    return a + (hw[:, 0] * np.sin(psi))[:, None] * e_side + (sign * hw[:, 1] * np.cos(psi))[:, None] * e_front
+
+
+def _arm_top_sign(limb: Limb) -> float:
+    """+1 if the limb's e_side points upward (left arm in the A-pose), else -1 (right arm)."""
+    e_side, _ = section_frame(limb.direction(np.array([0.05])))
+    return 1.0 if e_side[0, 2] > 0 else -1.0
+
+
+def _tee_targets(topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: dict, category: str):
+    lat = topo.vertex_lattice
+    side, r, c = lat[:, 0], lat[:, 1].astype(float), lat[:, 2].astype(float)
+    tr, yr, tc, sc, nc = dims.torso_rows, dims.yoke_rows, dims.torso_cols, dims.sleeve_cols, dims.neck_cols
+    rows = tr + yr
+    pos = np.zeros((len(lat), 3))
+    fixed = np.zeros(len(lat), dtype=bool)
+
+    if category == "top":
+        z_hem = (m.z_waist + 0.02) + s["length"] * ((m.z_hip - 0.12) - (m.z_waist + 0.02))
+        flare, hang = 0.0, 0.7
+    elif category == "coat":
+        z_hem = (m.z_hip - 0.05) + s["length"] * ((m.z_ankle + 0.02) - (m.z_hip - 0.05))
+        flare, hang = s["flare"], 0.9
+    else:  # dress
+        z_hem = (m.z_crotch - 0.04) + s["length"] * ((m.z_ankle - 0.03) - (m.z_crotch - 0.04))
+        flare, hang = s["flare"], 0.0
+    ease = s["ease"]
+    z_arm = m.z_armpit
+
+    # Torso rows: ellipses around the body's sections.
+    torso = (c >= sc) & (c <= sc + tc) & (r <= tr)
+    z = z_hem + (z_arm - z_hem) * (r[torso] / tr)
+    # Tops and coats hang straight from the chest (blend ``hang``); dresses follow the body to the
+    # hips, then hang. Below the hips every garment clears both legs.
+    z_hang = m.z_hip if category == "dress" else m.z_chest
+    sec_fit = _torso_sections(m, z, ease, z_hang, flare, m.z_hip, 0.0)
+    sec_hang = _torso_sections(m, z, ease, z_hang, flare, m.z_hip, 1.0)
+    w = np.maximum(hang, np.clip((m.z_hip + 0.02 - z) / 0.1, 0.0, 1.0))[:, None]
+    sec = sec_fit + w * (sec_hang - sec_fit)
+    phi = np.pi * ((c[torso] - sc) / tc - 0.5)
+    x, y = _ellipse(sec[:, 0], sec[:, 1], sec[:, 2], sec[:, 3], phi, side[torso])
+    pos[torso] = np.stack([x, y, z], axis=1)
+    fixed[torso] = True
+
+    # Sleeves: rings around the arm axis, from the armhole (t = 0) to the cuff.
+    sleeve_len = max(s["sleeve_length"] * m.arm_L.length, 0.015)
+    sleeve_ease = np.float64(0.008 + 0.045 * s["sleeve_width"]) + 0.3 * ease
+    for limb, cols_from_armhole in ((m.arm_L, c - (sc + tc)), (m.arm_R, sc - c)):
+        sel = (cols_from_armhole >= 0) & (r >= tr)
+        t = sleeve_len * cols_from_armhole[sel] / sc
+        psi = _arm_top_sign(limb) * np.pi * ((r[sel] - tr) / yr - 0.5)
+        pos[sel] = _limb_ring(limb, t, psi, side[sel], np.full(sel.sum(), sleeve_ease), hang=s["sleeve_width"])
+        fixed[sel] = True
+
+    # Shoulder line and neckline (top row of the yoke).
+    w_neck = m.neck_radius + 0.01 + s["neck_width"]
+    neck0, neck1 = sc + (tc - nc) // 2, sc + (tc + nc) // 2
+    z_nb = m.z_neck_base - 0.01
+    top = (r == rows) & (c >= sc) & (c <= sc + tc)
+    sec_nb = m.section(np.array([z_nb]))[0]
+    for limb, c_arm, c_neck, x_neck in ((m.arm_R, sc, neck0, -w_neck), (m.arm_L, sc + tc, neck1, w_neck)):
+        lo, hi = min(c_arm, c_neck), max(c_arm, c_neck)
+        sel = top & (c >= lo) & (c <= hi)
+        arm_top = _limb_ring(limb, np.zeros(1), np.array([_arm_top_sign(limb) * np.pi / 2]),
+                             np.array([FRONT]), np.array([sleeve_ease]))[0]
+        neck_pt = np.array([x_neck, sec_nb[1], z_nb])
+        w = (c[sel] - c_arm) / (c_neck - c_arm)
+        pos[sel] = (1 - w)[:, None] * arm_top + w[:, None] * neck_pt
+        # Lift the middle of the seam over the trapezius so it does not cut the shoulder.
+        pos[sel, 2] += 0.02 * np.sin(np.pi * w)
+        fixed[sel] = True
+    neck = top & (c > neck0) & (c < neck1)
+    theta = np.pi * (c[neck] - neck0) / (neck1 - neck0)
+    depth = np.where(side[neck] == FRONT, s["neck_depth"] + 0.005, 0.015)
+    xn = -w_neck * np.cos(theta)
+    zn = z_nb - depth * np.sin(theta)
+    secn = m.section(zn)
+    half_depth = secn[:, 3] * np.sqrt(np.clip(1.0 - ((xn - secn[:, 0]) / (secn[:, 2] + 1e-6)) ** 2, 0.0, 1.0))
+    yn = secn[:, 1] + np.where(side[neck] == FRONT, -1.0, 1.0) * (half_depth + 0.5 * ease + CLEARANCE_M)
+    pos[neck] = np.stack([xn, yn, zn], axis=1)
+    fixed[neck] = True
+
+    # Free junctions: the yoke, the top of the side seams, the sleeve columns next to the armhole.
+    yoke = (r > tr) & (r < rows) & (c > sc) & (c < sc + tc)
+    near_side = (r > tr - 4) & ((np.abs(c - sc) <= 4) | (np.abs(c - (sc + tc)) <= 4)) & (c >= sc) & (c <= sc + tc)
+    fixed[yoke | near_side] = False
+    armhole_cols = (r >= tr) & ((c == sc) | (c == sc + tc))
+    fixed[armhole_cols] = True
+    return pos, fixed
+
+
+def _tube_targets(topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: dict):
+    lat = topo.vertex_lattice
+    side, r, c = lat[:, 0], lat[:, 1].astype(float), lat[:, 2].astype(float)
+    z_top = (m.z_hip + 0.08) + s["rise"] * (m.z_waist - (m.z_hip + 0.08))
+    z_hem = (m.z_crotch - 0.04) + s["length"] * ((m.z_ankle - 0.03) - (m.z_crotch - 0.04))
+    z = z_hem + (z_top - z_hem) * r / dims.rows
+    sec = _torso_sections(m, z, s["ease"], z_top, s["flare"], z_top, 1.0)
+    phi = np.pi * (c / dims.cols - 0.5)
+    x, y = _ellipse(sec[:, 0], sec[:, 1], sec[:, 2], sec[:, 3], phi, side)
+    return np.stack([x, y, z], axis=1), np.ones(len(lat), dtype=bool)
+
+
+def _trousers_targets(topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: dict):
+    lat = topo.vertex_lattice
+    side, r, c = lat[:, 0], lat[:, 1].astype(float), lat[:, 2].astype(float)
+    leg, band, lc, gap = dims.leg_rows, dims.band_rows, dims.leg_cols, dims.gap_cols
+    cols = 2 * lc + gap
+    pos = np.zeros((len(lat), 3))
+    fixed = np.zeros(len(lat), dtype=bool)
+
+    z_top = (m.z_hip + 0.08) + s["rise"] * (m.z_waist - (m.z_hip + 0.08))
+    z_crotch = m.z_crotch - 0.025
+    bsel = r >= leg
+    z = z_crotch + (z_top - z_crotch) * (r[bsel] - leg) / band
+    sec = _torso_sections(m, z, s["ease"], z_top, 0.0, z_top, 0.6)
+    phi = np.pi * (c[bsel] / cols - 0.5)
+    x, y = _ellipse(sec[:, 0], sec[:, 1], sec[:, 2], sec[:, 3], phi, side[bsel])
+    pos[bsel] = np.stack([x, y, z], axis=1)
+    fixed[bsel] = True
+
+    leg_ease_base = 0.005 + 0.075 * s["leg_width"] + 0.5 * s["ease"]
+    for limb, lsel, u, inner_sign in (
+        (m.leg_R, (c <= lc) & (r <= leg), c / lc, -1.0),
+        (m.leg_L, (c >= lc + gap) & (r <= leg), (c - lc - gap) / lc, 1.0),
+    ):
+        # Arc length of the crotch height along this leg's axis.
+        t_crotch = float(np.interp(-z_crotch, -limb.points[:, 2], limb.lengths))
+        t_hem = t_crotch + 0.06 + s["leg_length"] * (limb.length - 0.01 - t_crotch - 0.06)
+        t = t_hem + (t_crotch - t_hem) * r[lsel] / leg
+        t_knee = float(limb.lengths[1])
+        bell = 0.08 * s["flare"] * np.clip((t - t_knee) / max(limb.length - t_knee, 1e-3), 0.0, 1.0)
+        psi = np.pi * (u[lsel] - 0.5)
+        p = _limb_ring(limb, t, psi, side[lsel], leg_ease_base + bell, hang=0.3 + 0.7 * s["leg_width"])
+        # The two legs must not cross the midline (that would make the legs intersect).
+        p[:, 0] = inner_sign * np.maximum(inner_sign * p[:, 0], 0.006)
+        pos[lsel] = p
+        fixed[lsel] = True
+    crotch = (r >= leg - 6) & (r <= leg + 4)
+    fixed[crotch] = False
+    return pos, fixed
+
+
+def biharmonic_fill(faces: np.ndarray, positions: np.ndarray, fixed: np.ndarray) -> np.ndarray:
+    """Replace free vertices by the minimiser of ||L x||^2 (uniform Laplacian) with fixed ones held."""
+    n = len(positions)
+    free = ~fixed
+    if not free.any():
+        return positions.copy()
+    lap = uniform_laplacian(faces, n)
+    q = (lap.T @ lap).tocsr()
+    qff = q[free][:, free]
+    qfc = q[free][:, fixed]
+    rhs = -(qfc @ positions[fixed])
+    solve = spla.factorized(sp.csc_matrix(qff))
+    out = positions.copy()
+    out[free] = np.stack([solve(rhs[:, k]) for k in range(3)], axis=1)
+    return out
+
+
+def enforce_clearance(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray,
+                      body_faces: np.ndarray, clearance: float, rounds: int = 4,
+                      smooth: float = 0.3, pinned: np.ndarray | None = None) -> np.ndarray:
+    """Alternate 'push every vertex closer than ``clearance`` (or inside) out along the closest body
+    face normal' with one step of Laplacian smoothing, ending with a push. Returns new positions."""
+    import igl
+
+    from garverse.geometry.collision import winding_numbers
+
+    bv = np.ascontiguousarray(body_vertices, dtype=np.float64)
+    bf = np.ascontiguousarray(body_faces, dtype=np.int64)
+    fn = np.cross(bv[bf[:, 1]] - bv[bf[:, 0]], bv[bf[:, 2]] - bv[bf[:, 0]])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-20)
+    lap = uniform_laplacian(faces, len(vertices))
+    x = np.array(vertices, dtype=np.float64)
+    for k in range(rounds + 1):
+        d2, fi, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(x), bv, bf)
+        inside = winding_numbers(x, bv, bf) > 0.5
+        dist = np.sqrt(d2)
+        bad = inside | (dist < clearance)
+        x[bad] = closest[bad] + clearance * fn[np.asarray(fi, dtype=np.int64)[bad]]
+        if k == rounds:
+            break
+        step = -(lap @ x)
+        if pinned is not None:
+            step[pinned] = 0.0
+        x = x + smooth * step
+    return x
+
+
+def run_program(topo: PanelTopology, category: str, style: dict[str, float], m: BodyMeasurements,
+                body_vertices: np.ndarray, body_faces: np.ndarray) -> ProgramResult:
+    """Style (dict of the category's parameters) -> garment vertices on the given rest body."""
+    dims = CATEGORY_DIMS[category]
+    if dims.kind == "tube":
+        pos, fixed = _tube_targets(topo, dims, m, style)
+    elif dims.kind == "trousers":
+        pos, fixed = _trousers_targets(topo, dims, m, style)
+    else:
+        pos, fixed = _tee_targets(topo, dims, m, style, category)
+    pos = biharmonic_fill(topo.faces, pos, fixed)
+    pos = enforce_clearance(pos, topo.faces, body_vertices, body_faces, CLEARANCE_M)
+    return ProgramResult(pos, ~fixed)

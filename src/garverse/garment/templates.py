@@ -1,0 +1,134 @@
+"""The template registry: one fixed topology per category, stored as data and loaded through one
+code path for all five categories.
+
+Templates live in ``garverse/assets/templates/<category>.npz`` (vertices, faces, boundary loops,
+strips, lattice) with a ``<category>.json`` beside it (metadata: counts, boundary names, style
+defaults, the body they were built on, generator version). ``python -m garverse.garment.templates``
+rebuilds them from the garment programs on the mean anny body in its rest pose.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from garverse.core.categories import CATEGORIES, Category, validate_category
+from garverse.core.garment import BoundaryLoop, GarmentTemplate
+from garverse.core.mesh import TriMesh
+from garverse.garment.layout import PanelTopology, build_topology
+from garverse.garment.layouts import CATEGORY_DIMS, make_layout
+from garverse.garment.style import style_space
+from garverse.geometry.topology import k_ring
+from garverse.io.atomic import atomic_path, write_json
+
+logger = logging.getLogger(__name__)
+
+#: Bumped whenever the garment programs or layouts change the templates.
+TEMPLATE_VERSION = 1
+#: Edge rings around each boundary that form its boundary strip (paper §4.4).
+STRIP_RINGS = 3
+
+
+def assets_dir() -> Path:
+    return Path(str(resources.files("garverse"))) / "assets" / "templates"
+
+
+@functools.lru_cache(maxsize=None)
+def topology(category: str) -> PanelTopology:
+    """The category's fixed topology (cheap; computed from the layout)."""
+    return build_topology(make_layout(validate_category(category)))
+
+
+def _landmarks(boundaries: dict[str, np.ndarray]) -> dict[str, int]:
+    """Four landmarks per boundary at 0, 1/4, 1/2, 3/4 of the loop; ``<name>_0`` is the loop's
+    canonical start (front centre for hems, waists and necks; front middle for cuffs and legs)."""
+    out = {}
+    for name, loop in boundaries.items():
+        for q in range(4):
+            out[f"{name}_{q}"] = int(loop[(q * len(loop)) // 4])
+    return out
+
+
+def assemble_template(category: Category, vertices: np.ndarray) -> GarmentTemplate:
+    """Wrap template-topology positions into a :class:`GarmentTemplate` with boundaries and strips."""
+    topo = topology(category)
+    bounds = tuple(
+        BoundaryLoop(name, loop, k_ring(topo.faces, topo.num_vertices, loop, STRIP_RINGS))
+        for name, loop in topo.boundaries.items()
+    )
+    grid = {"front": topo.vertex_grid[0], "back": topo.vertex_grid[1]}
+    return GarmentTemplate(category, TriMesh(vertices, topo.faces), bounds, _landmarks(topo.boundaries), grid)
+
+
+def build_template(category: str) -> GarmentTemplate:
+    """Run the category's garment program at the default style on the mean rest body."""
+    from garverse.garment.program import run_program
+    from garverse.garment.bodyfit import mean_body_context
+
+    cat = validate_category(category)
+    ctx = mean_body_context()
+    space = style_space(cat)
+    res = run_program(topology(cat), cat, space.as_dict(space.default), ctx.measurements,
+                      ctx.vertices_rest, ctx.faces)
+    return assemble_template(cat, res.vertices)
+
+
+def save_template(template: GarmentTemplate, directory: Path | None = None) -> None:
+    directory = Path(directory) if directory is not None else assets_dir()
+    cat = template.category
+    topo = topology(cat)
+    with atomic_path(directory / f"{cat}.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, vertices=template.mesh.vertices.astype(np.float64),
+                                faces=template.mesh.faces.astype(np.int32))
+    space = style_space(cat)
+    meta = {
+        "category": cat,
+        "template_version": TEMPLATE_VERSION,
+        "frame": "world (metres, Z-up, subject faces -Y), rest pose of the mean anny body",
+        "num_vertices": template.mesh.num_vertices,
+        "num_faces": template.mesh.num_faces,
+        "boundaries": {b.name: {"num_vertices": int(len(b.vertex_indices)),
+                                "num_strip_vertices": int(len(b.strip_indices))} for b in template.boundaries},
+        "layout": CATEGORY_DIMS[cat].__dict__,
+        "style": space.describe(),
+        "num_seam_vertices": int(topo.is_seam.sum()),
+    }
+    write_json(directory / f"{cat}.json", meta)
+
+
+@functools.lru_cache(maxsize=None)
+def get_template(category: str) -> GarmentTemplate:
+    """Load the shipped template of ``category`` (the one registry for all categories)."""
+    cat = validate_category(category)
+    path = assets_dir() / f"{cat}.npz"
+    if not path.is_file():
+        raise FileNotFoundError(f"template asset missing: {path} (run python -m garverse.garment.templates)")
+    with np.load(path) as data:
+        vertices = data["vertices"].astype(np.float64)
+        faces = data["faces"].astype(np.int64)
+    template = assemble_template(cat, vertices)
+    if not np.array_equal(template.mesh.faces, faces):
+        raise RuntimeError(f"{path} does not match the {cat} layout; rebuild the templates")
+    return template
+
+
+def template_metadata(category: str) -> dict:
+    return json.loads((assets_dir() / f"{validate_category(category)}.json").read_text())
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO)
+    for cat in CATEGORIES:
+        t = build_template(cat)
+        save_template(t)
+        print(f"{cat}: {t.mesh.num_vertices} vertices, boundaries {t.boundary_names}")
+
+
+if __name__ == "__main__":
+    main()
