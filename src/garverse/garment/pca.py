@@ -1,0 +1,88 @@
+"""Statistical garment model (paper Eq. 4): G(alpha) = T_g + B_g(alpha), B_g(alpha) = sum_k alpha_k U_k.
+
+PCA over the T-posed style garments of one category (all share the template topology). As in
+the authors' code, coefficients are raw projections (not whitened): alpha = U^T (x - mean), with
+orthonormal components U. 32 components by default; fewer when the database is smaller
+(at most N - 1 for N garments), recorded in the model.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from garverse.core.categories import Category, validate_category
+from garverse.io.atomic import atomic_path
+
+NUM_COMPONENTS = 32
+
+
+@dataclass(frozen=True)
+class GarmentPCA:
+    """Attributes:
+        category: garment category.
+        mean: (V, 3) float64 mean garment T_g [m] (world frame, rest pose of the mean body).
+        components: (K, V*3) float64 orthonormal rows U_k.
+        singular_values: (K,) of the centred data matrix.
+        explained_variance_ratio: (K,).
+    """
+
+    category: Category
+    mean: np.ndarray
+    components: np.ndarray
+    singular_values: np.ndarray
+    explained_variance_ratio: np.ndarray
+
+    @property
+    def num_components(self) -> int:
+        return int(self.components.shape[0])
+
+    def encode(self, vertices: np.ndarray) -> np.ndarray:
+        """(..., V, 3) garments -> (..., K) coefficients alpha."""
+        x = np.asarray(vertices, dtype=np.float64)
+        flat = (x - self.mean).reshape(*x.shape[:-2], -1)
+        return flat @ self.components.T
+
+    def decode(self, alpha: np.ndarray) -> np.ndarray:
+        """(..., K) coefficients -> (..., V, 3) garments, G(alpha) (Eq. 4)."""
+        a = np.asarray(alpha, dtype=np.float64)
+        flat = a @ self.components
+        return self.mean + flat.reshape(*a.shape[:-1], *self.mean.shape)
+
+    def save(self, path: str | os.PathLike) -> None:
+        with atomic_path(Path(path)) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, category=np.array(self.category), mean=self.mean,
+                                    components=self.components, singular_values=self.singular_values,
+                                    explained_variance_ratio=self.explained_variance_ratio)
+
+    @staticmethod
+    def load(path: str | os.PathLike) -> "GarmentPCA":
+        with np.load(Path(path)) as d:
+            return GarmentPCA(validate_category(str(d["category"])), d["mean"], d["components"],
+                              d["singular_values"], d["explained_variance_ratio"])
+
+
+def fit_pca(category: str, garments: np.ndarray, num_components: int = NUM_COMPONENTS) -> GarmentPCA:
+    """Fit on (N, V, 3) garments of one category. Uses an SVD of the centred (N x 3V) matrix."""
+    x = np.asarray(garments, dtype=np.float64)
+    if x.ndim != 3 or x.shape[0] < 2:
+        raise ValueError("PCA needs at least two garments of shape (V, 3)")
+    mean = x.mean(axis=0)
+    centred = (x - mean).reshape(len(x), -1)
+    _, s, vt = np.linalg.svd(centred, full_matrices=False)
+    k = min(num_components, len(x) - 1, vt.shape[0])
+    var = s ** 2
+    ratio = var[:k] / max(var.sum(), 1e-30)
+    return GarmentPCA(validate_category(category), mean, vt[:k], s[:k], ratio)
+
+
+def reconstruction_error_mm(model: GarmentPCA, garments: np.ndarray) -> dict[str, float]:
+    """Per-vertex Euclidean error of decode(encode(x)) in millimetres: mean and max over garments."""
+    x = np.asarray(garments, dtype=np.float64)
+    err = np.linalg.norm(model.decode(model.encode(x)) - x, axis=-1) * 1000.0
+    return {"mean_mm": float(err.mean()), "max_mm": float(err.max()),
+            "per_garment_mean_mm": [float(e) for e in err.mean(axis=1)]}

@@ -1,0 +1,68 @@
+"""Fine-garment composition from the three LOD databases (paper §3.1, Eqs. 1-3, with Eqs. 7-10).
+
+All garments of a category share the template topology, so every operation is per vertex:
+
+    M_C = sum_i lambda_i S_i                      interpolation of style garments (convex weights)
+    M_L = M_C + L_F - L_C                         (Eq. 1) local details transferred
+    T   = LBS^-1(D_F) - D_T                       (Eq. 3) deformation offsets in the rest space
+    M_D = LBS(M_L + B~_s(M_L, beta) + T)          (Eq. 2 with Eqs. 7-8, 10)
+
+D_T lives on the T-posed body of shape beta, while M_L is worn on the mean body; B~_s carries M_L
+onto the shaped body before the offsets are added (the paper's SMPL-shape transfer). LBS uses the
+garment weights W~ = w(M_L) W transferred from the body (Eq. 10); LBS^-1 of D_F uses D_T's weights.
+Collisions with the posed body are resolved at the end (``resolve_collisions``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from garverse.body.anny_body import inverse_lbs, lbs
+
+
+def interpolate_styles(style_garments: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """M_C = sum_i w_i S_i for (n, V, 3) garments and (n,) convex weights (summing to 1)."""
+    w = np.asarray(weights, dtype=np.float64)
+    if w.ndim != 1 or len(w) != len(style_garments):
+        raise ValueError("one weight per style garment")
+    if np.any(w < 0) or not np.isclose(w.sum(), 1.0):
+        raise ValueError("interpolation weights must be non-negative and sum to 1")
+    return np.tensordot(w, np.asarray(style_garments, dtype=np.float64), axes=1)
+
+
+def add_local_detail(coarse: np.ndarray, detail_coarse: np.ndarray, detail_fine: np.ndarray) -> np.ndarray:
+    """Eq. 1: M_L = M_C + L_F - L_C."""
+    return np.asarray(coarse, np.float64) + np.asarray(detail_fine, np.float64) - np.asarray(detail_coarse, np.float64)
+
+
+def _to_torch(x) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x, dtype=np.float64))
+
+
+def deformation_offsets(d_rest: np.ndarray, d_posed: np.ndarray, skin_weights: np.ndarray,
+                        bone_transforms: np.ndarray) -> np.ndarray:
+    """Eq. 3: T = LBS^-1(D_F) - D_T.
+
+    Args:
+        d_rest: (V, 3) D_T on the T-posed shaped body; d_posed: (V, 3) D_F on the posed body.
+        skin_weights: (V, J) weights of D_T; bone_transforms: (J, 4, 4) rest -> posed.
+    """
+    unposed = inverse_lbs(_to_torch(d_posed)[None], _to_torch(skin_weights), _to_torch(bone_transforms)[None])[0]
+    return unposed.numpy() - np.asarray(d_rest, dtype=np.float64)
+
+
+def compose_fine(detailed_rest: np.ndarray, shape_displacement: np.ndarray, offsets: np.ndarray,
+                 skin_weights: np.ndarray, bone_transforms: np.ndarray) -> np.ndarray:
+    """Eq. 2: M_D = LBS(M_L + B~_s + T) with per-vertex garment weights W~ (Eq. 10)."""
+    rest = np.asarray(detailed_rest, np.float64) + np.asarray(shape_displacement, np.float64) + np.asarray(offsets, np.float64)
+    return lbs(_to_torch(rest)[None], _to_torch(skin_weights), _to_torch(bone_transforms)[None])[0].numpy()
+
+
+def resolve_collisions(vertices: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
+                       margin: float = 0.003) -> np.ndarray:
+    """Push garment vertices that ended inside the posed body back out (paper: collisions resolved
+    at the end of the composition)."""
+    from garverse.geometry.collision import push_out_of_body
+
+    return push_out_of_body(vertices, body_vertices, body_faces, margin)

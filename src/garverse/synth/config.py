@@ -1,0 +1,88 @@
+"""Configuration of the LOD dataset synthesis stage (``garverse synth``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from garverse.core.categories import CATEGORIES, validate_category
+from garverse.sim.config import DEFORM_FAST, DRAPE_FAST, TEST, WRINKLE_FAST, SimConfig
+
+DATABASES = ("style", "detail", "deformation", "fine")
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """One synthesis run. Counts are per category.
+
+    The three basic databases are smaller than the fine dataset, as in the paper (e.g. dress:
+    863 style / 86 detail / 622 deformation garments feeding 5,000 fine samples); by default their
+    sizes follow from ``num_fine`` through the ``*_per_fine`` ratios.
+    """
+
+    categories: tuple[str, ...] = CATEGORIES
+    """Garment categories to synthesise."""
+    num_fine: int = 20
+    """Fine garments (with renders) per category."""
+    style_per_fine: float = 0.3
+    """Garment Style database size as a fraction of ``num_fine`` (at least ``min_style``)."""
+    detail_per_fine: float = 0.15
+    """Local Detail database size as a fraction of ``num_fine`` (at least 1)."""
+    deformation_per_fine: float = 0.3
+    """Garment Deformation database size as a fraction of ``num_fine`` (at least 1)."""
+    min_style: int = 3
+    """Smallest style database (interpolation needs several garments)."""
+    seed: int = 0
+    """Master seed; every item's seed derives from (seed, database, category, index)."""
+    workers: int = 2
+    """Worker processes (one simulation per process; warp's CPU kernels are single-threaded)."""
+    renders_per_sample: int = 2
+    """Random camera views rendered per fine sample."""
+    image_size: int = 512
+    """Render width = height, pixels."""
+    styles_per_interpolation: int = 2
+    """Style garments mixed into each M_C (random convex weights)."""
+    test_fraction: float = 0.2
+    """Fraction of fine samples in the held-out test split."""
+    detail_smoothing_iterations: int = 40
+    """Taubin iterations that turn a wrinkled L_F into its smooth counterpart L_C."""
+    skin_smoothing_iterations: int = 10
+    """Diffusion of transferred skinning weights over the garment (0 = the paper's weights)."""
+    pose_keyframes: int = 4
+    """Body keyframes from rest to the target pose in a deformation simulation."""
+    with_other_garments: bool = True
+    """Render fine samples with a garment of a complementary category worn with them."""
+    drape: SimConfig = field(default_factory=lambda: DRAPE_FAST)
+    deform: SimConfig = field(default_factory=lambda: DEFORM_FAST)
+    wrinkle: SimConfig = field(default_factory=lambda: WRINKLE_FAST)
+
+    def __post_init__(self) -> None:
+        for c in self.categories:
+            validate_category(c)
+        if not self.categories:
+            raise ValueError("no categories given")
+        if self.num_fine <= 0:
+            raise ValueError(f"count must be positive, got {self.num_fine}")
+        if self.workers <= 0:
+            raise ValueError(f"workers must be positive, got {self.workers}")
+        if not 0.0 < self.test_fraction < 1.0:
+            raise ValueError("test_fraction must be in (0, 1)")
+        if self.renders_per_sample < 0 or self.image_size < 32:
+            raise ValueError("renders_per_sample must be >= 0 and image_size >= 32")
+
+    def count(self, database: str) -> int:
+        if database == "fine":
+            return self.num_fine
+        if database == "style":
+            return max(self.min_style, round(self.style_per_fine * self.num_fine))
+        ratio = self.detail_per_fine if database == "detail" else self.deformation_per_fine
+        return max(1, round(ratio * self.num_fine))
+
+
+#: Shipped defaults: a small dataset of every category with 512 px renders.
+DEFAULT = SynthConfig()
+
+#: Small enough for tests and the README's quick run: 2 fine samples per category, tiny sims.
+MINI = replace(DEFAULT, num_fine=2, min_style=2, renders_per_sample=1, image_size=128,
+               detail_smoothing_iterations=20, drape=TEST, deform=TEST, wrinkle=TEST)
+
+PRESETS: dict[str, SynthConfig] = {"default": DEFAULT, "mini": MINI}

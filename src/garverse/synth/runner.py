@@ -1,0 +1,162 @@
+"""The synthesis stage: build the LOD databases, the fine dataset with renders, and the PCA models.
+
+Layout of the output directory::
+
+    OUT/manifest.json                      run manifest: config, counts, split, PCA report
+    OUT/<database>/manifest.json           per-database manifest: one record per finished item
+    OUT/<database>/<category>/<index>/     one item (written atomically, ``item.json`` last)
+    OUT/pca/<category>.npz                 statistical garment model (paper Eq. 4)
+
+Runs are deterministic for a seed (item seeds do not depend on worker count or order) and
+resumable: a rerun with the same seed skips items whose directory is complete.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import logging
+import multiprocessing as mp
+import os
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from garverse.io.manifest import ManifestError, new_manifest, read_manifest, write_manifest
+from garverse.synth.config import DATABASES, SynthConfig
+from garverse.synth import items as synth_items
+
+logger = logging.getLogger(__name__)
+
+ProgressFn = Callable[[str, int, int], None]
+
+
+def _worker_init() -> None:
+    import torch
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+
+
+def _run_item(database: str, config: SynthConfig, category: str, index: int, root: str) -> dict:
+    return synth_items.ITEM_FUNCTIONS[database](config, category, index, Path(root))
+
+
+def _check_writable(root: Path) -> None:
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        probe = root / ".write_probe"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as exc:
+        raise OSError(f"output directory {root} is not writable: {exc.strerror or exc}") from exc
+
+
+def _comparable(config: SynthConfig) -> dict:
+    """Config fields that must match for a resume (counts and workers may change)."""
+    d = dataclasses.asdict(config)
+    for k in ("num_fine", "workers", "categories"):
+        d.pop(k)
+    return d
+
+
+def _load_or_create_manifest(root: Path, config: SynthConfig) -> dict:
+    path = root / "manifest.json"
+    if path.exists():
+        manifest = read_manifest(path)
+        if manifest.get("stage") != "synth":
+            raise ManifestError(f"{path} is not a synth manifest")
+        old = manifest.get("resume_key")
+        new = _jsonable(_comparable(config))
+        if old != new:
+            changed = sorted(k for k in set(old or {}) | set(new) if (old or {}).get(k) != new.get(k))
+            raise ManifestError(f"{root} was synthesised with another configuration (differs in {changed}); "
+                                "use a new output directory")
+        return manifest
+    return new_manifest("synth", config, resume_key=_jsonable(_comparable(config)), databases={})
+
+
+def _jsonable(obj):
+    import json
+
+    return json.loads(json.dumps(obj, default=str))
+
+
+def split_indices(num: int, test_fraction: float, seed: int, category_index: int) -> dict[str, list[int]]:
+    """Deterministic train/test split of fine-sample indices (80/20 by default)."""
+    rng = np.random.default_rng([seed, 99, category_index])
+    perm = rng.permutation(num)
+    n_test = max(1, int(round(test_fraction * num))) if num > 1 else 0
+    return {"train": sorted(int(i) for i in perm[n_test:]), "test": sorted(int(i) for i in perm[:n_test])}
+
+
+def run_synth(config: SynthConfig, out_dir: str | os.PathLike, progress: ProgressFn | None = None) -> dict:
+    """Run (or resume) a synthesis. Returns the final run manifest."""
+    from garverse.core.categories import CATEGORIES
+
+    root = Path(out_dir)
+    _check_writable(root)
+    manifest = _load_or_create_manifest(root, config)
+    manifest["config"] = _jsonable(dataclasses.asdict(config))
+    db_manifests = {}
+    for db in DATABASES:
+        p = root / db / "manifest.json"
+        db_manifests[db] = read_manifest(p) if p.exists() else new_manifest(f"synth.{db}", config, database=db)
+
+    ctx = mp.get_context("spawn")
+    pool = cf.ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx, initializer=_worker_init) \
+        if config.workers > 1 else None
+    try:
+        for db in DATABASES:
+            tasks = [(c, i) for c in config.categories for i in range(config.count(db))]
+            todo = [(c, i) for c, i in tasks if not synth_items.is_done(root, db, c, i)]
+            items = db_manifests[db]["items"]
+            for c, i in tasks:
+                if (c, i) not in todo and f"{c}/{i:05d}" not in items:
+                    items[f"{c}/{i:05d}"] = synth_items.read_record(root, db, c, i)
+            logger.info("%s: %d items, %d to do", db, len(tasks), len(todo))
+            done = len(tasks) - len(todo)
+            if progress:
+                progress(db, done, len(tasks))
+            if pool is None:
+                results = (( (c, i), _run_item(db, config, c, i, str(root))) for c, i in todo)
+            else:
+                futures = {pool.submit(_run_item, db, config, c, i, str(root)): (c, i) for c, i in todo}
+                results = ((futures[f], f.result()) for f in cf.as_completed(futures))
+            for (c, i), record in results:
+                items[f"{c}/{i:05d}"] = record
+                done += 1
+                write_manifest(root / db / "manifest.json", db_manifests[db])
+                if progress:
+                    progress(db, done, len(tasks))
+            write_manifest(root / db / "manifest.json", db_manifests[db])
+            manifest["databases"][db] = {"manifest": f"{db}/manifest.json",
+                                         "counts": {c: config.count(db) for c in config.categories}}
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+
+    manifest["split"] = {c: split_indices(config.count("fine"), config.test_fraction, config.seed, CATEGORIES.index(c))
+                         for c in config.categories}
+    manifest["pca"] = fit_pca_models(root, config)
+    write_manifest(root / "manifest.json", manifest)
+    return manifest
+
+
+def fit_pca_models(root: Path, config: SynthConfig) -> dict:
+    """PCA (paper Eq. 4) over each category's style database; reports reconstruction errors."""
+    from garverse.garment.pca import NUM_COMPONENTS, fit_pca, reconstruction_error_mm
+
+    report = {}
+    for c in config.categories:
+        garments = np.stack([synth_items._load_style(root, c, i) for i in range(config.count("style"))])
+        model = fit_pca(c, garments, NUM_COMPONENTS)
+        (root / "pca").mkdir(exist_ok=True)
+        model.save(root / "pca" / f"{c}.npz")
+        err = reconstruction_error_mm(model, garments)
+        report[c] = {"file": f"pca/{c}.npz", "num_components": model.num_components,
+                     "num_garments": int(len(garments)),
+                     "explained_variance": float(model.explained_variance_ratio.sum()),
+                     "train_error_mean_mm": err["mean_mm"], "train_error_max_mm": err["max_mm"]}
+    return report
