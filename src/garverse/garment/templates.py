@@ -123,7 +123,12 @@ def template_metadata(category: str) -> dict:
 
 
 def main() -> None:
+    import torch
+
     logging.basicConfig(level=logging.INFO)
+    # One thread, as in tests and synthesis workers: float32 reductions in anny depend on the
+    # thread count, and the clearance pass can turn 1e-7 differences into sub-millimetre ones.
+    torch.set_num_threads(1)
     for cat in CATEGORIES:
         t = build_template(cat)
         save_template(t)

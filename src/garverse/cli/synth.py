@@ -1,0 +1,58 @@
+"""``garverse synth``: synthesise the LOD databases, fine garments with renders, and PCA models."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("synth", help="synthesise the LOD garment dataset (paper §3)",
+                       description="Build the Garment Style, Local Detail and Garment Deformation databases, "
+                                   "compose fine garments with paired renders, and fit the PCA garment models.")
+    p.add_argument("--out", required=True, help="output directory (created; a rerun resumes it)")
+    p.add_argument("--preset", choices=["mini", "default"], default="default",
+                   help="mini: 2 tiny samples per category (tests, quick look); default: 20 per category")
+    p.add_argument("--category", action="append", default=None,
+                   help="garment category (repeatable; default: all five)")
+    p.add_argument("--count", type=int, default=None, help="fine samples per category (overrides the preset)")
+    p.add_argument("--seed", type=int, default=0, help="master seed (same seed -> same dataset)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from garverse.core.categories import validate_category
+    from garverse.synth.config import PRESETS
+    from garverse.synth.runner import run_synth
+
+    cfg = PRESETS[args.preset]
+    changes = {"seed": args.seed, "workers": args.workers}
+    if args.category:
+        changes["categories"] = tuple(validate_category(c) for c in args.category)
+    if args.count is not None:
+        changes["num_fine"] = args.count
+    cfg = dataclasses.replace(cfg, **changes)
+
+    bars = {}
+    progress = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        def progress(db: str, done: int, total: int) -> None:
+            if db not in bars:
+                bars[db] = tqdm(total=total, desc=f"{db:>11}", unit="item")
+            bars[db].n = done
+            bars[db].refresh()
+
+    try:
+        manifest = run_synth(cfg, args.out, progress)
+    finally:
+        for b in bars.values():
+            b.close()
+    print(json.dumps({"out": args.out, "pca": manifest["pca"],
+                      "split": {c: {k: len(v) for k, v in s.items()} for c, s in manifest["split"].items()}},
+                     indent=2))
+    return 0
