@@ -61,8 +61,13 @@ def compose_fine(detailed_rest: np.ndarray, shape_displacement: np.ndarray, offs
 
 def resolve_collisions(vertices: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
                        margin: float = 0.003) -> np.ndarray:
-    """Push garment vertices that ended inside the posed body back out (paper: collisions resolved
-    at the end of the composition)."""
+    """Push garment vertices that ended inside the posed body onto its surface + ``margin`` (paper:
+    collisions resolved at the end of the composition).
+
+    Known limit: where the posed body overlaps itself (a hand resting on the hip), a point pushed
+    onto one part's surface can still be inside the other part; such points (a few per thousand
+    in those poses) are left rather than moved centimetres away, which would tear spikes.
+    """
     from garverse.geometry.collision import push_out_of_body
 
     return push_out_of_body(vertices, body_vertices, body_faces, margin)

@@ -1,0 +1,147 @@
+"""The synthesis stage end to end on a tiny run: structure, manifests, topology across databases,
+no body penetration, determinism under a seed, resume, and bad input through the CLI."""
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from garverse.cli.main import main as cli_main
+from garverse.garment.templates import get_template
+from garverse.geometry.collision import count_inside
+from garverse.io.mesh_io import read_mesh
+from garverse.synth import items as synth_items
+from garverse.synth.config import DATABASES, MINI
+from garverse.synth.runner import run_synth
+
+CATEGORY = "skirt"
+TINY_SIM = dataclasses.replace(MINI.drape, max_frames=6, min_frames=3, transition_frames=5, settle_frames=2, substeps=3)
+CONFIG = dataclasses.replace(MINI, categories=(CATEGORY,), workers=1, drape=TINY_SIM, deform=TINY_SIM,
+                             wrinkle=TINY_SIM, image_size=64)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    manifest = run_synth(CONFIG, root)
+    return root, manifest
+
+
+def test_manifest_schema(run_dir):
+    root, manifest = run_dir
+    m = json.loads((root / "manifest.json").read_text())
+    assert m["schema_version"] == 1 and m["stage"] == "synth"
+    assert m["config"]["seed"] == 0 and m["config"]["categories"] == [CATEGORY]
+    assert set(m["databases"]) == set(DATABASES)
+    split = m["split"][CATEGORY]
+    assert sorted(split["train"] + split["test"]) == list(range(CONFIG.count("fine")))
+    assert len(split["test"]) >= 1 and not set(split["train"]) & set(split["test"])
+    assert m["pca"][CATEGORY]["num_components"] == CONFIG.count("style") - 1
+    for db in DATABASES:
+        dbm = json.loads((root / db / "manifest.json").read_text())
+        assert len(dbm["items"]) == CONFIG.count(db)
+        for key, rec in dbm["items"].items():
+            assert rec["database"] == db and rec["category"] == CATEGORY
+            d = root / db / key
+            for f in rec["files"].values():
+                for name in (f if isinstance(f, list) else [f]):
+                    assert (d / name).is_file()
+
+
+def test_topology_identical_across_databases(run_dir):
+    root, _ = run_dir
+    faces = get_template(CATEGORY).mesh.faces
+    files = {"style": ["garment.ply"], "detail": ["coarse.ply", "fine.ply"],
+             "deformation": ["rest.ply", "posed.ply"],
+             "fine": ["garment_posed.ply", "garment_coarse_tpose.ply", "garment_fine_tpose.ply"]}
+    for db, names in files.items():
+        for d in sorted((root / db / CATEGORY).iterdir()):
+            for n in names:
+                mesh = read_mesh(d / n)
+                assert np.array_equal(mesh.faces, faces), (db, d.name, n)
+                assert np.isfinite(mesh.vertices).all()
+
+
+def test_no_body_penetration_after_synthesis(run_dir):
+    root, _ = run_dir
+    for d in sorted((root / "fine" / CATEGORY).iterdir()):
+        g, b = read_mesh(d / "garment_posed.ply"), read_mesh(d / "body_posed.ply")
+        # Only where the posed body overlaps itself (hand on hip) may a few vertices stay inside
+        # (see compose.resolve_collisions); bound them at 0.5 % of the garment.
+        assert count_inside(g.vertices, b.vertices, b.faces) <= 0.005 * g.num_vertices
+    for d in sorted((root / "style" / CATEGORY).iterdir()):
+        from garverse.garment.bodyfit import mean_body_context
+
+        ctx = mean_body_context()
+        assert count_inside(read_mesh(d / "garment.ply").vertices, ctx.vertices_rest, ctx.faces) == 0
+
+
+def test_renders_exist_and_match_camera(run_dir):
+    root, _ = run_dir
+    from PIL import Image
+
+    for d in sorted((root / "fine" / CATEGORY).iterdir()):
+        rec = json.loads((d / "item.json").read_text())
+        assert len(rec["renders"]) == CONFIG.renders_per_sample
+        view = d / rec["renders"][0]["dir"]
+        img = np.asarray(Image.open(view / "image.png"))
+        assert img.shape == (64, 64, 3)
+        amodal = np.asarray(Image.open(view / "mask_amodal.png")) > 0
+        visible = np.asarray(Image.open(view / "mask_visible.png")) > 0
+        assert amodal.sum() > 0 and not (visible & ~amodal).any()
+
+
+def test_deterministic_under_seed(run_dir, tmp_path):
+    root, _ = run_dir
+    # Recompute one style item (a simulation) and one fine item (composition + renders) elsewhere.
+    synth_items.make_style_item(CONFIG, CATEGORY, 0, tmp_path)
+    a = (root / "style" / CATEGORY / "00000" / "garment.ply").read_bytes()
+    b = (tmp_path / "style" / CATEGORY / "00000" / "garment.ply").read_bytes()
+    assert a == b
+    for db in ("style", "detail", "deformation"):
+        shutil.copytree(root / db, tmp_path / "copy" / db)
+    synth_items.make_fine_item(CONFIG, CATEGORY, 1, tmp_path / "copy")
+    for name in ("garment_posed.ply", "renders/view_00/image.png", "renders/view_00/normals_garment.png"):
+        assert (root / "fine" / CATEGORY / "00001" / name).read_bytes() == \
+            (tmp_path / "copy" / "fine" / CATEGORY / "00001" / name).read_bytes()
+
+
+def test_resume_skips_finished_items(run_dir):
+    root, _ = run_dir
+    before = {p: p.stat().st_mtime_ns for p in root.rglob("item.json")}
+    run_synth(CONFIG, root)
+    after = {p: p.stat().st_mtime_ns for p in root.rglob("item.json")}
+    assert before == after
+
+
+def test_resume_with_other_seed_is_refused(run_dir):
+    root, _ = run_dir
+    with pytest.raises(ValueError, match="another configuration"):
+        run_synth(dataclasses.replace(CONFIG, seed=5), root)
+
+
+def test_cli_bad_input(tmp_path, capsys):
+    assert cli_main(["synth", "--preset", "mini", "--category", "hat", "--out", str(tmp_path / "a")]) == 2
+    assert "unknown garment category" in capsys.readouterr().err
+    assert cli_main(["synth", "--preset", "mini", "--count", "0", "--out", str(tmp_path / "b")]) == 2
+    assert "count must be positive" in capsys.readouterr().err
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert cli_main(["synth", "--preset", "mini", "--out", str(blocker / "sub")]) == 2
+    assert "not writable" in capsys.readouterr().err
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    (corrupt / "manifest.json").write_text("{not json")
+    assert cli_main(["synth", "--preset", "mini", "--category", CATEGORY, "--out", str(corrupt)]) == 2
+    assert "corrupt" in capsys.readouterr().err
+    assert sorted(p.name for p in corrupt.iterdir()) == ["manifest.json"]  # nothing half-written
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_preview_sheets(run_dir, tmp_path):
+    from garverse.synth.preview import write_preview
+
+    paths = write_preview(run_dir[0], tmp_path, max_items=2, size=64)
+    assert sorted(p.name for p in paths) == sorted(f"{db}_{CATEGORY}.png" for db in DATABASES)
