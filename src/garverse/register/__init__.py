@@ -1,1 +1,27 @@
-"""garverse.register"""
+"""Registration stage (paper §4.4): boundary strip fitting and non-rigid ICP (docs/registration.md)."""
+
+from garverse.register.boundary import BoundaryTarget, StripFit, crop_to_cylinder, fit_strip
+from garverse.register.config import (
+    REGISTRATION_PRESETS,
+    BoundaryFitConfig,
+    NicpConfig,
+    NicpStage,
+    RegistrationConfig,
+    registration_config,
+)
+from garverse.register.nicp import NicpResult, nicp
+from garverse.register.pipeline import (
+    RegistrationInputError,
+    RegistrationResult,
+    boundaries_from_topology,
+    check_mesh,
+    match_boundary_targets,
+    register_garment,
+)
+
+__all__ = [
+    "REGISTRATION_PRESETS", "BoundaryFitConfig", "BoundaryTarget", "NicpConfig", "NicpResult", "NicpStage",
+    "RegistrationConfig", "RegistrationInputError", "RegistrationResult", "StripFit", "boundaries_from_topology",
+    "check_mesh", "crop_to_cylinder", "fit_strip", "match_boundary_targets", "nicp", "register_garment",
+    "registration_config",
+]

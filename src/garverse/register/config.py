@@ -1,0 +1,115 @@
+"""Typed configuration of garment registration (paper §4.4): boundary strip fitting and
+non-rigid ICP, with one schedule per garment category.
+
+Weights are for positions in the *normalised registration frame* (template centred, bounding-box
+diagonal 1; applied and undone inside :func:`garverse.register.register_garment`), so they do not
+depend on the garment's size. The output is always in the input frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from garverse.core.categories import CATEGORIES, Category, validate_category
+
+
+@dataclass(frozen=True)
+class BoundaryFitConfig:
+    """L_boundary = w_c L_c + w_lap L_lap + w_edge L_edge + w_normal L_normal (paper Eq. L_boundary)."""
+
+    chamfer_weight: float = 1.0
+    """w_c on the symmetric squared Chamfer between strip samples and target boundary points."""
+    laplacian_weight: float = 0.1
+    """w_lap on the change of uniform-Laplacian coordinates of the strip (relative to the start)."""
+    edge_weight: float = 0.05
+    """w_edge on squared edge-length change, in units of the mean edge length."""
+    normal_weight: float = 0.01
+    """w_normal on 1 - cos between neighbouring face normals of the strip."""
+    num_iterations: int = 300
+    """Adam steps (the authors' code uses 2,000 SGD steps)."""
+    learning_rate: float = 0.003
+    """Adam step size in normalised units (x diagonal = metres)."""
+    samples_per_edge: int = 3
+    """Chamfer samples per loop edge for curve targets (includes the edge's first vertex)."""
+    num_surface_samples: int = 2000
+    """Chamfer samples on the strip for band targets."""
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class NicpStage:
+    """One stiffness level of Amberg et al. 2007 (their Alg. 1): iterate correspondences and a
+    sparse linear solve until the vertices move less than ``tolerance`` or ``max_iterations``.
+
+    Terms (normalised frame; see docs/registration.md):
+    stiffness^2 ||(M x G) X||^2 + ||W (D X - U)||^2 + landmark_weight^2 ||D_L X - U_L||^2
+    + edge_weight^2 ||B D X - T_e||^2 (edge vectors with rest lengths, linearised about the current
+    directions).
+    """
+
+    stiffness: float
+    landmark_weight: float
+    edge_weight: float = 0.5
+    max_iterations: int = 6
+    tolerance: float = 1e-4
+
+
+@dataclass(frozen=True)
+class NicpConfig:
+    """Non-rigid ICP: a stiffness schedule, correspondence filters and a short nonlinear polish with
+    the full L_nicp (data, landmark, Laplacian, edge and normal-consistency terms; paper Eqs.
+    L_nicp, L_reg; the authors' code drops the normal term, we keep it)."""
+
+    stages: tuple[NicpStage, ...] = (
+        NicpStage(stiffness=50.0, landmark_weight=10.0),
+        NicpStage(stiffness=20.0, landmark_weight=5.0),
+        NicpStage(stiffness=8.0, landmark_weight=3.0),
+        NicpStage(stiffness=3.0, landmark_weight=2.0),
+        NicpStage(stiffness=1.0, landmark_weight=2.0),
+    )
+    gamma: float = 1.0
+    """Weight of the translation part in the stiffness term (Amberg's G = diag(1, 1, 1, gamma))."""
+    max_distance: float = 0.1
+    """Correspondences farther than this (normalised units) are ignored (the vertex stays put)."""
+    max_normal_angle_deg: float = 60.0
+    """Correspondences whose target normal differs more than this are ignored (caps, far side)."""
+    polish_iterations: int = 40
+    """Adam steps of the nonlinear L_nicp polish after the linear stages (0 = off)."""
+    polish_learning_rate: float = 0.0005
+    polish_landmark_weight: float = 10.0
+    polish_laplacian_weight: float = 0.5
+    polish_edge_weight: float = 0.5
+    polish_normal_weight: float = 0.002
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """Boundary fitting then NICP; one per category in :data:`REGISTRATION_PRESETS`."""
+
+    boundary: BoundaryFitConfig = field(default_factory=BoundaryFitConfig)
+    nicp: NicpConfig = field(default_factory=NicpConfig)
+    max_scale_ratio: float = 3.0
+    """Template and target bounding-box diagonals may differ by at most this factor (both metres)."""
+
+
+_BASE = RegistrationConfig()
+
+#: Per-category schedules (the supplement: "different weight schedulers for various clothing").
+#: Long, loose garments (dress, coat) start stiffer so the far hem does not fold in before the
+#: landmarks pull it; pants keep a stiffer last stage so the two legs do not swap correspondences.
+REGISTRATION_PRESETS: dict[str, RegistrationConfig] = {
+    "skirt": _BASE,
+    "top": _BASE,
+    "dress": dataclasses.replace(_BASE, nicp=dataclasses.replace(_BASE.nicp, stages=(
+        NicpStage(stiffness=80.0, landmark_weight=10.0),) + _BASE.nicp.stages)),
+    "coat": dataclasses.replace(_BASE, nicp=dataclasses.replace(_BASE.nicp, stages=(
+        NicpStage(stiffness=80.0, landmark_weight=10.0),) + _BASE.nicp.stages)),
+    "pant": dataclasses.replace(_BASE, nicp=dataclasses.replace(_BASE.nicp, stages=_BASE.nicp.stages[:-1] + (
+        NicpStage(stiffness=2.0, landmark_weight=2.0),))),
+}
+assert set(REGISTRATION_PRESETS) == set(CATEGORIES)
+
+
+def registration_config(category: Category | str) -> RegistrationConfig:
+    return REGISTRATION_PRESETS[validate_category(category)]

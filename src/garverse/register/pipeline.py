@@ -1,0 +1,132 @@
+"""Garment registration (paper §4.4): fit the boundary strips, then NICP with the fitted strips as
+landmarks. Input checks raise :class:`RegistrationInputError` (a ``ValueError``) with one clear line.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from garverse.core.garment import BoundaryLoop, GarmentTemplate
+from garverse.core.mesh import TriMesh
+from garverse.geometry.normals import face_areas
+from garverse.geometry.topology import boundary_loops, edge_face_counts, k_ring
+from garverse.register.boundary import BoundaryTarget, StripFit, fit_strip
+from garverse.register.config import RegistrationConfig
+from garverse.register.nicp import NicpResult, _normaliser, nicp
+
+log = logging.getLogger(__name__)
+
+
+class RegistrationInputError(ValueError):
+    """Template, target or boundary annotations are unusable (empty, NaN, non-manifold, scale...)."""
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """The registered garment: ``mesh`` has the template's faces exactly and vertices in the input
+    frame; ``strips`` the fitted boundary strips (input frame); ``seconds`` wall time per step."""
+
+    mesh: TriMesh
+    strips: tuple[StripFit, ...]
+    nicp: NicpResult
+    seconds: dict[str, float]
+
+
+def check_mesh(mesh: TriMesh, what: str) -> None:
+    """Raise :class:`RegistrationInputError` for empty, non-finite, degenerate or non-manifold meshes."""
+    if mesh.num_faces == 0 or mesh.num_vertices < 3:
+        raise RegistrationInputError(f"{what} mesh is empty (no faces)")
+    if not np.isfinite(mesh.vertices).all():
+        raise RegistrationInputError(f"{what} mesh has NaN or infinite vertex coordinates")
+    if not face_areas(mesh.vertices, mesh.faces).sum() > 0:
+        raise RegistrationInputError(f"{what} mesh has zero surface area")
+    _, counts = edge_face_counts(mesh.faces)
+    if counts.max() > 2:
+        raise RegistrationInputError(
+            f"{what} mesh is non-manifold: {int((counts > 2).sum())} edges are shared by more than two faces")
+
+
+def check_scales(template: TriMesh, target: TriMesh, max_ratio: float) -> None:
+    _, st = _normaliser(template.vertices)
+    _, sm = _normaliser(target.vertices)
+    ratio = max(st, sm) / max(min(st, sm), 1e-12)
+    if ratio > max_ratio:
+        raise RegistrationInputError(
+            f"template and target sizes differ by {ratio:.1f}x (bounding-box diagonals {st:.3g} vs {sm:.3g}); "
+            f"both must be in metres in one frame (limit {max_ratio:g}x)")
+
+
+def boundaries_from_topology(mesh: TriMesh, strip_rings: int = 3) -> tuple[BoundaryLoop, ...]:
+    """Name a plain mesh's open boundary loops ``boundary_0, boundary_1, ...`` (largest first), with
+    ``strip_rings``-ring strips, for templates that come as bare mesh files."""
+    loops = sorted(boundary_loops(mesh.faces), key=len, reverse=True)
+    return tuple(BoundaryLoop(f"boundary_{i}", lp, k_ring(mesh.faces, mesh.num_vertices, lp, strip_rings))
+                 for i, lp in enumerate(loops))
+
+
+def match_boundary_targets(boundaries: Sequence[BoundaryLoop], vertices: np.ndarray,
+                           curves: Sequence[np.ndarray], kind: str = "curve") -> dict[str, BoundaryTarget]:
+    """Assign unnamed target boundary point sets to template loops by centroid distance (Hungarian)."""
+    from scipy.optimize import linear_sum_assignment
+
+    if len(curves) != len(boundaries):
+        raise RegistrationInputError(
+            f"template has {len(boundaries)} open boundaries but {len(curves)} target boundaries were given")
+    a = np.array([vertices[b.vertex_indices].mean(0) for b in boundaries])
+    bc = np.array([np.asarray(c, dtype=np.float64).mean(0) for c in curves])
+    rows, cols = linear_sum_assignment(np.linalg.norm(a[:, None] - bc[None], axis=-1))
+    return {boundaries[r].name: BoundaryTarget(boundaries[r].name, curves[c], kind) for r, c in zip(rows, cols)}
+
+
+def register_garment(template: GarmentTemplate | TriMesh, target: TriMesh,
+                     boundary_targets: Mapping[str, BoundaryTarget],
+                     config: RegistrationConfig = RegistrationConfig(),
+                     boundaries: Sequence[BoundaryLoop] | None = None) -> RegistrationResult:
+    """Register a coarse garment (template topology) onto a fine target mesh (paper §4.4).
+
+    Args:
+        template: a :class:`GarmentTemplate` (its boundaries are used) or a bare :class:`TriMesh`
+            with ``boundaries`` given.
+        target: the fine garment surface (e.g. marching-cubes output, holes capped), same frame.
+        boundary_targets: boundary name -> :class:`BoundaryTarget`, one per template boundary.
+    Returns:
+        :class:`RegistrationResult`; its mesh has exactly the template's faces, in the input frame.
+    """
+    if isinstance(template, GarmentTemplate):
+        mesh, loops = template.mesh, tuple(template.boundaries)
+    else:
+        mesh, loops = template, tuple(boundaries or ())
+    check_mesh(mesh, "template")
+    check_mesh(target, "target")
+    check_scales(mesh, target, config.max_scale_ratio)
+    if not loops:
+        raise RegistrationInputError("template has no boundary annotations (no boundary loops given)")
+    missing = [b.name for b in loops if b.name not in boundary_targets]
+    if missing:
+        raise RegistrationInputError(f"missing target boundary annotations for {', '.join(missing)}")
+    for b in loops:
+        if b.vertex_indices.size < 3 or b.vertex_indices.max() >= mesh.num_vertices:
+            raise RegistrationInputError(f"boundary {b.name!r} has invalid vertex indices")
+
+    t0 = time.perf_counter()
+    c, s = _normaliser(mesh.vertices)
+    v_n = (mesh.vertices - c) / s
+    strips = []
+    for b in loops:
+        tg = boundary_targets[b.name]
+        fit = fit_strip(v_n, mesh.faces, b, BoundaryTarget(tg.name, (tg.points - c) / s, tg.kind), config.boundary)
+        strips.append(StripFit(fit.name, fit.vertex_indices, fit.positions * s + c, fit.final_chamfer * s * s))
+    t1 = time.perf_counter()
+    lm = np.concatenate([f.vertex_indices for f in strips])
+    lp = np.concatenate([f.positions for f in strips])
+    lm, first = np.unique(lm, return_index=True)  # strips of two loops could overlap on tiny meshes
+    res = nicp(mesh, target, lm, lp[first], config.nicp)
+    t2 = time.perf_counter()
+    log.info("registered %d vertices: boundary fit %.2f s, nicp %.2f s", mesh.num_vertices, t1 - t0, t2 - t1)
+    return RegistrationResult(mesh.with_vertices(res.vertices), tuple(strips), res,
+                              {"boundary_fit": t1 - t0, "nicp": t2 - t1})

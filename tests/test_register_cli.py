@@ -1,0 +1,85 @@
+"""CLI entry points of register and evaluate, called through their own parsers (no dispatcher)."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from garverse.evaluate.fixtures import skirt_template, sphere_mesh
+from garverse.io.mesh_io import read_mesh, write_mesh
+
+
+def _parse(module, argv):
+    p = argparse.ArgumentParser()
+    module.add_parser(p.add_subparsers())
+    return p.parse_args(argv)
+
+
+@pytest.fixture
+def files(tmp_path):
+    coarse = skirt_template(10, 24)
+    gt = skirt_template(10, 24, fold_amplitude_m=0.01, tilt_m=0.03, length_m=0.6).mesh
+    write_mesh(tmp_path / "template.ply", coarse.mesh)
+    write_mesh(tmp_path / "target.ply", gt)
+    np.savez(tmp_path / "b.npz", **{b.name: gt.vertices[b.vertex_indices] for b in coarse.boundaries})
+    return tmp_path, coarse
+
+
+def test_register_cli_writes_mesh_report_manifest(files):
+    from garverse.cli import register
+
+    d, coarse = files
+    args = _parse(register, ["register", "--template", str(d / "template.ply"), "--target", str(d / "target.ply"),
+                             "--target-boundaries", str(d / "b.npz"), "--out", str(d / "out")])
+    assert register.run(args) == 0
+    out = read_mesh(d / "out" / "registered.ply")
+    np.testing.assert_array_equal(out.faces, coarse.mesh.faces)
+    report = json.loads((d / "out" / "report.json").read_text())
+    assert report["topology_preserved"] is True
+    assert json.loads((d / "out" / "manifest.json").read_text())["stage"] == "register"
+
+
+@pytest.mark.parametrize("problem", ["no_boundaries", "nan_target", "scale"])
+def test_register_cli_bad_input_leaves_no_output(files, problem):
+    from garverse.cli import register
+
+    d, _ = files
+    target = d / "target.ply"
+    argv = ["register", "--template", str(d / "template.ply"), "--out", str(d / "out")]
+    if problem != "no_boundaries":
+        argv += ["--target-boundaries", str(d / "b.npz")]
+    if problem == "nan_target":
+        target.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                          "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                          "nan 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    if problem == "scale":
+        m = read_mesh(target); write_mesh(target, m.with_vertices(m.vertices * 100))
+    with pytest.raises(ValueError):
+        register.run(_parse(register, argv + ["--target", str(target)]))
+    assert not (d / "out").exists()
+    assert not [p for p in d.iterdir() if p.name.startswith(".out")]
+
+
+def test_evaluate_cli_files_and_dirs(tmp_path, capsys):
+    from garverse.cli import evaluate
+
+    for sub in ("pred", "gt"):
+        (tmp_path / sub).mkdir()
+    write_mesh(tmp_path / "pred" / "a.ply", sphere_mesh(0.3, 2))
+    write_mesh(tmp_path / "gt" / "a.ply", sphere_mesh(0.3, 2))
+    write_mesh(tmp_path / "pred" / "b.ply", sphere_mesh(0.31, 2))
+    write_mesh(tmp_path / "gt" / "b.ply", sphere_mesh(0.3, 2))
+    args = _parse(evaluate, ["evaluate", str(tmp_path / "pred"), str(tmp_path / "gt"), "--out", str(tmp_path / "m"),
+                             "--num-samples", "5000", "--num-volume-samples", "20000"])
+    assert evaluate.run(args) == 0
+    data = json.loads((tmp_path / "m" / "metrics.json").read_text())
+    assert data["items"]["a"]["chamfer_mm"] < 1e-3
+    assert data["items"]["b"]["chamfer_mm"] == pytest.approx(10.0, rel=0.05)
+    assert data["mean"]["chamfer_mm"] == pytest.approx(
+        (data["items"]["a"]["chamfer_mm"] + data["items"]["b"]["chamfer_mm"]) / 2)
+    assert "| **mean** |" in (tmp_path / "m" / "metrics.md").read_text()
+    assert "chamfer_mm" in capsys.readouterr().out
+    (tmp_path / "gt" / "c.ply").write_bytes((tmp_path / "gt" / "a.ply").read_bytes())
+    with pytest.raises(ValueError, match="no prediction"):
+        evaluate.run(_parse(evaluate, ["evaluate", str(tmp_path / "pred"), str(tmp_path / "gt")]))
