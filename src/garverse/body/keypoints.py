@@ -1,0 +1,41 @@
+"""Body keypoints regressed from anny vertices, and their correspondence to MediaPipe landmarks.
+
+``anny.KeypointsRegressor.coco`` gives 23 keypoints (17 COCO + big/small toes and heels) as fixed
+linear combinations of the posed vertices (differentiable).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+
+#: anny / COCO keypoint labels in regressor order.
+COCO23_LABELS: tuple[str, ...] = (
+    "nose", "left_eye", "right_eye", "left_ear", "right_ear", "left_shoulder", "right_shoulder",
+    "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hip", "right_hip", "left_knee",
+    "right_knee", "left_ankle", "right_ankle", "left_big_toe", "right_big_toe", "left_small_toe",
+    "right_small_toe", "left_heel", "right_heel",
+)
+COCO17_LABELS = COCO23_LABELS[:17]
+K = {name: i for i, name in enumerate(COCO23_LABELS)}
+
+@functools.lru_cache(maxsize=1)
+def _regressor(model_id: int, model):
+    import anny
+
+    reg = anny.KeypointsRegressor.coco(model)
+    if tuple(reg.labels) != COCO23_LABELS:
+        raise RuntimeError(f"unexpected anny COCO keypoint labels {reg.labels}")
+    return reg.regression_weights.to(torch.float32)
+
+
+def keypoint_weights(body) -> torch.Tensor:
+    """(23, V) float32 regression weights (rows sum to 1)."""
+    return _regressor(id(body.model), body.model)
+
+
+def keypoints_from_vertices(body, vertices: torch.Tensor) -> torch.Tensor:
+    """(B, V, 3) posed vertices -> (B, 23, 3) keypoints, same frame and units."""
+    return torch.einsum("kv,bvd->bkd", keypoint_weights(body), vertices)
+

@@ -1,0 +1,63 @@
+"""``garverse body PHOTO --out DIR``: fitted body, camera, person and garment masks, overlay."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("body", help="fit the anny body and garment masks to a photo",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("photo", help="JPEG, PNG, WebP, TIFF or BMP photo")
+    p.add_argument("--out", required=True, help="output directory (replaced atomically)")
+    p.add_argument("--person", type=int, default=0,
+                   help="which person to fit, 0 = largest (see report.json for the list)")
+    p.add_argument("--person-mask", default=None, help="PNG person mask overriding the automatic one")
+    p.add_argument("--garment-mask", default=None,
+                   help="PNG label image overriding the garment masks (1 upper, 2 lower, 3 full)")
+    p.add_argument("--max-side", type=int, default=None,
+                   help="longest side processed (larger photos are downscaled, results mapped back)")
+    p.add_argument("--iterations", type=int, default=None, help="body-fit L-BFGS evaluations")
+    p.set_defaults(run=run)
+    return p
+
+
+def run(args) -> int:
+    import torch
+
+    from garverse.recon.body_stage import BodyStageConfig, run_body_stage
+
+    torch.set_num_threads(1)  # 2-core machines oversubscribe badly (notes/environment.md)
+    cfg = BodyStageConfig(person=args.person)
+    if args.max_side:
+        cfg = dataclasses.replace(cfg, max_side_px=args.max_side)
+    if args.iterations:
+        cfg = dataclasses.replace(cfg, fit=dataclasses.replace(cfg.fit, iterations=args.iterations))
+    report = run_body_stage(args.photo, args.out, cfg, args.person_mask, args.garment_mask)
+    t = report["timings_s"]
+    print(f"{args.out}: {report['num_people']} person(s), fitted #{args.person}; "
+          f"garments {report['garment_layout']}; unseen: {', '.join(report['unseen_keypoints']) or 'none'}")
+    print("timings (s): " + json.dumps({k: round(v, 3) for k, v in t.items()}))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry (``python -m garverse.cli.body``), same error handling as garverse.cli.main."""
+    parser = argparse.ArgumentParser(prog="garverse")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_parser(sub)
+    args = parser.parse_args(["body", *(sys.argv[1:] if argv is None else argv)])
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.run(args) or 0)
+    except (ValueError, OSError) as exc:
+        print(f"garverse body: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,242 @@
+"""Stage: one photo -> fitted anny body, camera, person and garment masks, overlay (issue 4).
+
+``run_body_stage`` is importable and testable without the CLI; ``garverse body`` wraps it.
+Output directory (written atomically: complete or absent):
+
+  body.ply          fitted body mesh, world frame (metres, Z-up)
+  params.json       BodyParams.to_dict()
+  camera.json       PerspectiveCamera.to_dict() in *original* image pixels
+  person_mask.png   chosen person's mask, original size (0/255)
+  masks.png         garment labels, original size (0 bg, 1 upper, 2 lower, 3 full)
+  masks/*.png       upper/lower/full x visible/amodal, original size (0/255)
+  overlay.png       photo + landmarks + projected body outline + garment masks (processed size)
+  report.json       people found, choice, unseen keypoints, fit energies, timings per step
+  manifest.json     schema, version, config
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from garverse.body.fit import FitConfig, FitResult, fit_body
+from garverse.io.image import DEFAULT_MAX_SIDE_PX, LoadedImage, load_image, read_mask
+from garverse.recon.masks import GarmentMasks, garment_masks, masks_from_labels
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BodyStageConfig:
+    """Settings of ``garverse body``."""
+
+    person: int = 0
+    """Which person to fit, 0 = the largest (people are listed largest first in report.json)."""
+    max_side_px: int = DEFAULT_MAX_SIDE_PX
+    """Photos with a longer side are downscaled for processing; outputs map back to the original."""
+    fit: FitConfig = field(default_factory=FitConfig)
+
+
+@dataclass
+class BodyStageResult:
+    image: LoadedImage
+    fit: FitResult
+    person_mask: np.ndarray            # (h, w) bool, processed image
+    masks: GarmentMasks                # processed image
+    keypoints_uv_observed: np.ndarray  # (23, 2) processed pixels
+    visibility: np.ndarray             # (23,)
+    num_people: int
+    people_boxes: list
+    timings_s: dict
+
+
+def _largest_component_near(mask: np.ndarray, box) -> np.ndarray:
+    """Keep the connected components of ``mask`` that overlap the (grown) landmark box."""
+    from scipy.ndimage import label
+
+    lab, n = label(mask)
+    if n <= 1:
+        return mask
+    x0, y0, x1, y1 = box
+    gx, gy = 0.1 * (x1 - x0), 0.1 * (y1 - y0)
+    r0, r1 = int(max(0, y0 - gy)), int(min(mask.shape[0], y1 + gy + 1))
+    c0, c1 = int(max(0, x0 - gx)), int(min(mask.shape[1], x1 + gx + 1))
+    ids, counts = np.unique(lab[r0:r1, c0:c1], return_counts=True)
+    keep = [i for i, c in zip(ids, counts) if i > 0 and c > 0.05 * counts[ids > 0].max()]
+    return np.isin(lab, keep)
+
+
+def body_part_masks(fit: FitResult, faces: np.ndarray, skin_weights: np.ndarray, bone_labels,
+                    size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Projected (whole body, torso, legs) coverage masks of the fitted body, processed pixels."""
+    import cv2
+
+    w, h = size
+    uv, z = fit.camera.project(fit.vertices_world)
+    dom = np.asarray(skin_weights).argmax(1)[faces[:, 0]]
+    torso_bones = {i for i, b in enumerate(bone_labels)
+                   if b.startswith(("spine", "root", "pelvis", "clavicle", "shoulder01"))}
+    leg_bones = {i for i, b in enumerate(bone_labels) if b.startswith(("upperleg", "lowerleg"))}
+    tri = np.round((uv[faces] - 0.5) * 16).astype(np.int32)
+    ok = (z[faces] > 0).all(1) & np.isfinite(uv[faces]).all((1, 2))
+    out = [np.zeros((h, w), np.uint8) for _ in range(3)]
+    for f in np.nonzero(ok)[0]:
+        cv2.fillConvexPoly(out[0], tri[f], 1, shift=4)
+        if dom[f] in torso_bones:
+            cv2.fillConvexPoly(out[1], tri[f], 1, shift=4)
+        elif dom[f] in leg_bones:
+            cv2.fillConvexPoly(out[2], tri[f], 1, shift=4)
+    return tuple(m.astype(bool) for m in out)
+
+
+def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageConfig(),
+                  person_mask_path: str | None = None,
+                  garment_mask_path: str | None = None) -> BodyStageResult:
+    """Everything but writing. Raises ImageReadError / NoPersonError / ValueError on bad input."""
+    from garverse.body.anny_body import get_body
+    from garverse.recon.detect import find_people
+
+    timings = {}
+    t = time.perf_counter()
+    image = load_image(path, max_side_px=config.max_side_px)
+    timings["read_image"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    people, _ = find_people(image.rgb)
+    timings["detect_and_pose"] = time.perf_counter() - t
+    if not 0 <= config.person < len(people):
+        raise ValueError(f"--person {config.person} asked, but {len(people)} person(s) found "
+                         f"(0..{len(people) - 1}, largest first)")
+    obs = people[config.person]
+    uv, vis, xyz = obs.to_body_keypoints()
+
+    t = time.perf_counter()
+    if person_mask_path is not None:
+        user = read_mask(person_mask_path, image.original_size) > 0
+        person_mask = _resize_mask(user, image.size)
+    elif image.alpha is not None:
+        person_mask = image.alpha & _largest_component_near(obs.mask >= 0.5, obs.landmark_box) \
+            if (obs.mask >= 0.5).any() else image.alpha
+    else:
+        person_mask = _largest_component_near(obs.mask >= 0.5, obs.landmark_box)
+    timings["person_mask"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    body = get_body()
+    fit = fit_body(body, uv, vis, xyz, person_mask.astype(np.float32), image.size, config.fit)
+    timings["body_fit"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    _, torso_m, legs_m = body_part_masks(fit, body.faces, body.skin_weights.numpy(), body.bone_labels, image.size)
+    if garment_mask_path is not None:
+        labels = read_mask(garment_mask_path, image.original_size)
+        masks = masks_from_labels(_resize_mask(labels, image.size))
+    else:
+        masks = garment_masks(image.rgb, person_mask, uv, vis, torso_m, legs_m)
+    timings["garment_masks"] = time.perf_counter() - t
+    return BodyStageResult(image, fit, person_mask, masks, uv, vis, len(people),
+                           [list(map(float, p.landmark_box)) for p in people], timings)
+
+
+def _resize_mask(m: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    from PIL import Image
+
+    if (m.shape[1], m.shape[0]) == tuple(size):
+        return m.copy()
+    out = np.asarray(Image.fromarray(m.astype(np.uint8)).resize(size, Image.NEAREST))
+    return out.astype(bool) if m.dtype == bool else out
+
+
+def render_overlay(res: BodyStageResult, body_outline: np.ndarray) -> np.ndarray:
+    """(h, w, 3) uint8: photo, garment masks tinted, body outline, observed (green) and fitted (red)
+    keypoints."""
+    import cv2
+
+    img = res.image.rgb.astype(np.float64).copy()
+    tints = {"upper_visible": (255, 80, 40), "lower_visible": (40, 120, 255), "full_visible": (200, 60, 220)}
+    for name, colour in tints.items():
+        m = getattr(res.masks, name)
+        img[m] = 0.55 * img[m] + 0.45 * np.asarray(colour)
+    for name, colour in (("upper_amodal", (255, 80, 40)), ("lower_amodal", (40, 120, 255)),
+                         ("full_amodal", (200, 60, 220))):
+        m = getattr(res.masks, name).astype(np.uint8)
+        cs, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        img = np.ascontiguousarray(img.astype(np.uint8))
+        cv2.drawContours(img, cs, -1, colour, 1, lineType=cv2.LINE_AA)
+        img = img.astype(np.float64)
+    img = np.ascontiguousarray(img.astype(np.uint8))
+    cs, _ = cv2.findContours(body_outline.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(img, cs, -1, (255, 255, 0), 2, lineType=cv2.LINE_AA)
+    r = max(2, round(max(img.shape[:2]) / 200))
+    for p, v in zip(res.keypoints_uv_observed, res.visibility):
+        if v >= 0.5:
+            cv2.circle(img, tuple(np.round(p - 0.5).astype(int)), r + 1, (0, 255, 0), 1, cv2.LINE_AA)
+    for p in res.fit.keypoints_uv[:17]:
+        if np.isfinite(p).all():
+            cv2.circle(img, tuple(np.round(p - 0.5).astype(int)), r, (255, 0, 0), -1, cv2.LINE_AA)
+    return img
+
+
+def camera_in_original_pixels(cam, scale: float, original_size: tuple[int, int]):
+    """The fitting camera re-expressed for the original image (u_orig = u_proc / scale)."""
+    from garverse.core.camera import PerspectiveCamera
+
+    return PerspectiveCamera(cam.fx / scale, cam.fy / scale, cam.cx / scale, cam.cy / scale,
+                             int(original_size[0]), int(original_size[1]), cam.world_to_camera)
+
+
+def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
+                   config: BodyStageConfig = BodyStageConfig(), person_mask_path: str | None = None,
+                   garment_mask_path: str | None = None) -> dict:
+    """Process ``path`` and write ``out_dir`` atomically; returns the report dict."""
+    from PIL import Image
+
+    from garverse.body.anny_body import get_body
+    from garverse.core.mesh import TriMesh
+    from garverse.io.atomic import atomic_dir, write_json
+    from garverse.io.manifest import new_manifest, write_manifest
+    from garverse.io.mesh_io import write_mesh
+
+    t0 = time.perf_counter()
+    res = process_photo(path, config, person_mask_path, garment_mask_path)
+    body = get_body()
+    t = time.perf_counter()
+    outline, _, _ = body_part_masks(res.fit, body.faces, body.skin_weights.numpy(), body.bone_labels, res.image.size)
+    overlay = render_overlay(res, outline)
+    res.timings_s["overlay"] = time.perf_counter() - t
+    img = res.image
+    report = {
+        "image": str(img.path), "original_size": list(img.original_size),
+        "processed_size": list(img.size), "scale": img.scale,
+        "num_people": res.num_people, "people_landmark_boxes_processed_px": res.people_boxes,
+        "person": config.person,
+        "unseen_keypoints": res.fit.unseen_keypoints,
+        "garment_layout": res.masks.layout, "garment_mask_source": res.masks.source,
+        "fit_energies": res.fit.losses,
+        "keypoints_uv_fitted_original_px": img.processed_to_original_uv(res.fit.keypoints_uv).tolist(),
+    }
+    t = time.perf_counter()
+    with atomic_dir(out_dir) as tmp:
+        write_mesh(tmp / "body.ply", TriMesh(res.fit.vertices_world, body.faces))
+        write_json(tmp / "params.json", res.fit.params.to_dict())
+        write_json(tmp / "camera.json",
+                   camera_in_original_pixels(res.fit.camera, img.scale, img.original_size).to_dict())
+        Image.fromarray(img.mask_to_original(res.person_mask).astype(np.uint8) * 255).save(tmp / "person_mask.png")
+        Image.fromarray(img.mask_to_original(res.masks.label_image())).save(tmp / "masks.png")
+        (tmp / "masks").mkdir()
+        for name, m in res.masks.as_dict().items():
+            Image.fromarray(img.mask_to_original(m).astype(np.uint8) * 255).save(tmp / "masks" / f"{name}.png")
+        Image.fromarray(overlay).save(tmp / "overlay.png")
+        res.timings_s["write"] = time.perf_counter() - t
+        res.timings_s["total"] = time.perf_counter() - t0
+        report["timings_s"] = res.timings_s
+        write_json(tmp / "report.json", report)
+        write_manifest(tmp / "manifest.json", new_manifest(
+            "body", dataclasses.asdict(config), inputs={"image": str(Path(path).resolve())}))
+    return report

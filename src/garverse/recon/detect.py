@@ -1,0 +1,148 @@
+"""Find the people in a photo, so that MediaPipe pose (single-person) can run on each one.
+
+MediaPipe's pose detector returns at most one person and, on a wide frame with two people, often
+none, so we propose person boxes first with detectors that ship inside installed wheels (nothing is
+downloaded):
+
+* OpenCV's HOG + linear SVM pedestrian detector (Dalal & Triggs, CVPR 2005; the coefficients are
+  compiled into OpenCV) for standing, mostly full-body people;
+* MediaPipe's BlazeFace face detector (short- and full-range models ship in the wheel), whose box
+  is grown to a body box with rough anthropometric ratios (a standing adult is ~7.5 head heights
+  tall and ~3 head widths wide at the shoulders); this also catches partial views.
+
+Each proposal (plus the whole frame) is cropped and given to MediaPipe pose; results describing the
+same person are merged; on wide (or tall) frames, square windows the detectors did not explain are
+tried as well. People are listed largest first (mask area).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from garverse.recon.person import PersonObservation, run_pose
+
+logger = logging.getLogger(__name__)
+
+#: Longest side of the copy the box detectors run on (speed; people stay >= 128 px tall for HOG).
+DETECT_MAX_SIDE_PX = 800
+#: Two observations whose landmark boxes overlap more than this are the same person.
+SAME_PERSON_IOU = 0.4
+
+
+class NoPersonError(ValueError):
+    """No person was found in the photo."""
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """A candidate person box (x0, y0, x1, y1) in processed-image pixels and who proposed it."""
+
+    box: tuple[float, float, float, float]
+    source: str
+    score: float
+
+
+def _box_iou(a, b) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def hog_proposals(rgb: np.ndarray) -> list[Proposal]:
+    import cv2
+
+    h, w = rgb.shape[:2]
+    s = min(1.0, DETECT_MAX_SIDE_PX / max(h, w))
+    small = cv2.resize(rgb, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA) if s < 1 else rgb
+    hog = cv2.HOGDescriptor()
+    hog.setSVMDetector(cv2.HOGDescriptor_getDefaultPeopleDetector())
+    gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
+    boxes, weights = hog.detectMultiScale(gray, winStride=(8, 8), padding=(16, 16), scale=1.08)
+    out = []
+    for (x, y, bw, bh), wt in zip(boxes, np.ravel(weights) if len(boxes) else []):
+        if float(wt) < 0.3:
+            continue
+        out.append(Proposal((x / s, y / s, (x + bw) / s, (y + bh) / s), "hog", float(wt)))
+    return out
+
+
+def face_proposals(rgb: np.ndarray) -> list[Proposal]:
+    import mediapipe as mp
+
+    h, w = rgb.shape[:2]
+    out = []
+    for selection in (1, 0):  # full range (people up to ~5 m), then short range (close-ups)
+        with mp.solutions.face_detection.FaceDetection(model_selection=selection,
+                                                       min_detection_confidence=0.5) as fd:
+            res = fd.process(np.ascontiguousarray(rgb))
+        for det in res.detections or []:
+            bb = det.location_data.relative_bounding_box
+            fx, fy, fw, fh = bb.xmin * w, bb.ymin * h, bb.width * w, bb.height * h
+            # head height ~1.3 face-box heights; body ~7.5 heads tall, ~3 face widths wide
+            cx = fx + fw / 2
+            box = (cx - 2.2 * fw, fy - 0.6 * fh, cx + 2.2 * fw, fy + 9.0 * fh)
+            out.append(Proposal(box, f"face{selection}", float(det.score[0])))
+        if out:
+            break
+    return out
+
+
+def _grow(box, rgb_shape, frac: float) -> tuple[int, int, int, int]:
+    h, w = rgb_shape[:2]
+    x0, y0, x1, y1 = box
+    bw, bh = x1 - x0, y1 - y0
+    # square-ish crops suit MediaPipe's detector (it letterboxes to 224x224)
+    side_w = max(bw, 0.6 * bh) * (1 + frac)
+    side_h = bh * (1 + frac)
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    return (max(0, int(cx - side_w / 2)), max(0, int(cy - side_h / 2)),
+            min(w, int(np.ceil(cx + side_w / 2))), min(h, int(np.ceil(cy + side_h / 2))))
+
+
+def find_people(rgb: np.ndarray) -> tuple[list[PersonObservation], list[Proposal]]:
+    """All people found, largest first, and the box proposals that were tried.
+
+    Raises :class:`NoPersonError` when nobody is found.
+    """
+    proposals = hog_proposals(rgb) + face_proposals(rgb)
+    found: list[PersonObservation] = []
+
+    def add(obs: PersonObservation | None) -> None:
+        if obs is None or (obs.visibility >= 0.5).sum() < 6:
+            return
+        for i, other in enumerate(found):
+            if _box_iou(obs.landmark_box, other.landmark_box) > SAME_PERSON_IOU:
+                if obs.visibility.sum() > other.visibility.sum():  # keep the better-seen copy
+                    found[i] = obs
+                return
+        found.append(obs)
+
+    add(run_pose(rgb))
+    for prop in sorted(proposals, key=lambda p: -p.score):
+        # a proposal whose centre already lies in a found person's box is that person
+        cx, cy = (prop.box[0] + prop.box[2]) / 2, (prop.box[1] + prop.box[3]) / 2
+        if any(b[0] <= cx <= b[2] and b[1] <= cy <= b[3] for b in (o.landmark_box for o in found)):
+            continue
+        add(run_pose(rgb, _grow(prop.box, rgb.shape, 0.25)))
+    # Last resort for wide frames the detectors missed (small faces, non-pedestrian poses): square
+    # windows of the image height at half-height strides, skipping those centred on someone found.
+    h, w = rgb.shape[:2]
+    if w > 1.3 * h or h > 1.3 * w:
+        side = min(h, w)
+        steps = range(0, max(h, w) - side + 1, max(1, side // 2))
+        for off in list(steps) + [max(h, w) - side]:
+            box = (off, 0, off + side, h) if w > h else (0, off, w, off + side)
+            cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+            if any(b[0] <= cx <= b[2] and b[1] <= cy <= b[3] for b in (o.landmark_box for o in found)):
+                continue
+            add(run_pose(rgb, box))
+    if not found:
+        raise NoPersonError("no person found in the photo")
+    found.sort(key=lambda o: -o.area_px)
+    logger.info("found %d person(s) from %d proposals", len(found), len(proposals))
+    return found, proposals

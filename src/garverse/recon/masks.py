@@ -1,0 +1,202 @@
+"""Garment masks (upper, lower, full-length; visible and amodal) from a person mask, body keypoints
+and image colours.
+
+Method: GrabCut (Rother, Kolmogorov & Blake, SIGGRAPH 2004; OpenCV's implementation) run once per
+garment on the person's crop, with its trimap seeded from body regions instead of a user box:
+
+* sure garment: the core of its body region (upper: the shoulder-hip quadrilateral shrunk to 60 %
+  towards its centre; lower: the two thigh segments hip->knee, as thick strokes);
+* sure not-garment: outside the (dilated) person mask, the face (disc around nose/ears), the hands
+  (discs at the wrists) and the *other* garment's core;
+* probably garment: the rest of the person inside the garment's plausible rows (upper: shoulders to
+  mid-thigh; lower: waist down), probably not elsewhere.
+
+Overlaps are resolved by the waist line. A full-length garment (dress, long coat, jumpsuit) is
+declared when the upper and lower cores have the same colour (CIELAB distance below
+:data:`SAME_COLOUR_LAB`); its mask is then the union. Amodal masks add the fitted body's projected
+torso (upper) / legs (lower) inside the garment's vertical extent: what arms, hands or the other
+garment hide.
+
+All masks are (H, W) bool in the processed image; keypoints use anny's COCO-23 order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from garverse.body.keypoints import K
+
+#: CIELAB distance (OpenCV 8-bit Lab units) under which upper and lower cores count as one garment.
+SAME_COLOUR_LAB = 14.0
+#: GrabCut runs on a copy whose longer side is at most this (speed).
+GRABCUT_MAX_SIDE_PX = 320
+GRABCUT_ITERATIONS = 3
+LABELS = {"background": 0, "upper": 1, "lower": 2, "full": 3, "skin_or_other": 4}
+
+
+@dataclass(frozen=True)
+class GarmentMasks:
+    """Visible and amodal masks, (H, W) bool each; ``layout`` is "upper+lower" or "full"."""
+
+    upper_visible: np.ndarray
+    upper_amodal: np.ndarray
+    lower_visible: np.ndarray
+    lower_amodal: np.ndarray
+    full_visible: np.ndarray
+    full_amodal: np.ndarray
+    layout: str
+    source: str  # "auto" or "user"
+
+    def label_image(self) -> np.ndarray:
+        """(H, W) uint8 visible labels (:data:`LABELS`)."""
+        out = np.zeros(self.upper_visible.shape, np.uint8)
+        if self.layout == "full":
+            out[self.full_visible] = LABELS["full"]
+        else:
+            out[self.lower_visible] = LABELS["lower"]
+            out[self.upper_visible] = LABELS["upper"]
+        return out
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {k: getattr(self, k) for k in ("upper_visible", "upper_amodal", "lower_visible",
+                                                "lower_amodal", "full_visible", "full_amodal")}
+
+
+def _seen(vis, *names, thr=0.3):
+    return all(vis[K[n]] >= thr for n in names)
+
+
+def garment_masks(rgb: np.ndarray, person_mask: np.ndarray, keypoints_uv: np.ndarray,
+                  visibility: np.ndarray, torso_mask_body: np.ndarray | None = None,
+                  legs_mask_body: np.ndarray | None = None) -> GarmentMasks:
+    """Automatic garment masks (see module docstring).
+
+    Args:
+        person_mask: (H, W) bool. keypoints_uv: (23, 2) pixels. visibility: (23,).
+        torso_mask_body, legs_mask_body: (H, W) bool projections of the fitted body's torso / legs
+            (for the amodal masks); None leaves amodal = visible.
+    """
+    import cv2
+
+    h, w = person_mask.shape
+    pm = person_mask.astype(bool)
+    empty = np.zeros_like(pm)
+    if not pm.any():
+        return GarmentMasks(empty, empty, empty, empty, empty, empty, "upper+lower", "auto")
+    ys, xs = np.nonzero(pm)
+    pad = 10
+    x0, y0 = max(0, xs.min() - pad), max(0, ys.min() - pad)
+    x1, y1 = min(w, xs.max() + pad + 1), min(h, ys.max() + pad + 1)
+    s = min(1.0, GRABCUT_MAX_SIDE_PX / max(x1 - x0, y1 - y0))
+    cw, ch = max(8, round((x1 - x0) * s)), max(8, round((y1 - y0) * s))
+    crop = cv2.resize(np.ascontiguousarray(rgb[y0:y1, x0:x1]), (cw, ch), interpolation=cv2.INTER_AREA)
+    pm_c = cv2.resize(pm[y0:y1, x0:x1].astype(np.uint8), (cw, ch), interpolation=cv2.INTER_NEAREST) > 0
+    kp = (np.asarray(keypoints_uv, np.float64) - [x0, y0]) * s
+    vis = np.asarray(visibility)
+
+    def pt(name):
+        return kp[K[name]]
+
+    shoulder_w = np.linalg.norm(pt("left_shoulder") - pt("right_shoulder")) if _seen(
+        vis, "left_shoulder", "right_shoulder") else 0.25 * ch
+    stroke = max(2, int(0.18 * shoulder_w))
+    cores = {"upper": np.zeros((ch, cw), np.uint8), "lower": np.zeros((ch, cw), np.uint8)}
+    if _seen(vis, "left_shoulder", "right_shoulder", "left_hip", "right_hip"):
+        quad = np.array([pt("left_shoulder"), pt("right_shoulder"), pt("right_hip"), pt("left_hip")])
+        c = quad.mean(0)
+        cv2.fillConvexPoly(cores["upper"], np.round(c + 0.6 * (quad - c)).astype(np.int32), 1)
+    elif _seen(vis, "left_shoulder", "right_shoulder"):
+        a, b = pt("left_shoulder"), pt("right_shoulder")
+        down = np.array([0.0, 0.6 * np.linalg.norm(a - b)])
+        quad = np.array([a, b, b + down, a + down])
+        c = quad.mean(0)
+        cv2.fillConvexPoly(cores["upper"], np.round(c + 0.6 * (quad - c)).astype(np.int32), 1)
+    for side in ("left", "right"):
+        if _seen(vis, f"{side}_hip", f"{side}_knee"):
+            a, b = pt(f"{side}_hip"), pt(f"{side}_knee")
+            a2 = a + 0.2 * (b - a)
+            cv2.line(cores["lower"], tuple(np.round(a2).astype(int)), tuple(np.round(b).astype(int)), 1, stroke)
+    for k in cores:
+        cores[k] &= pm_c
+    not_garment = np.zeros((ch, cw), np.uint8)
+    if _seen(vis, "nose"):
+        r = int(0.3 * shoulder_w)
+        cv2.circle(not_garment, tuple(np.round(pt("nose")).astype(int)), max(2, r), 1, -1)
+    for side in ("left", "right"):
+        if _seen(vis, f"{side}_wrist"):
+            cv2.circle(not_garment, tuple(np.round(pt(f"{side}_wrist")).astype(int)), max(2, stroke // 2), 1, -1)
+    waist_y = np.mean([pt("left_hip")[1], pt("right_hip")[1]]) if _seen(vis, "left_hip", "right_hip") else ch
+    shoulder_y = np.mean([pt("left_shoulder")[1], pt("right_shoulder")[1]]) if _seen(
+        vis, "left_shoulder", "right_shoulder") else 0
+    knee_y = np.mean([pt(f"{s_}_knee")[1] for s_ in ("left", "right") if _seen(vis, f"{s_}_knee")]) \
+        if any(_seen(vis, f"{s_}_knee") for s_ in ("left", "right")) else ch
+    torso_len = max(waist_y - shoulder_y, 1.0)
+    rows = np.arange(ch)[:, None] * np.ones((1, cw))
+    plausible = {
+        "upper": (rows >= shoulder_y - 0.4 * torso_len) & (rows <= waist_y + 0.5 * (knee_y - waist_y)),
+        "lower": rows >= waist_y - 0.25 * torso_len,
+    }
+    bg_sure = cv2.dilate(pm_c.astype(np.uint8), np.ones((5, 5), np.uint8)) == 0
+    visible = {}
+    for name, other in (("upper", "lower"), ("lower", "upper")):
+        if not cores[name].any():
+            visible[name] = np.zeros((ch, cw), bool)
+            continue
+        tri = np.full((ch, cw), cv2.GC_PR_BGD, np.uint8)
+        tri[pm_c & plausible[name]] = cv2.GC_PR_FGD
+        tri[bg_sure] = cv2.GC_BGD
+        tri[(not_garment > 0) | (cores[other] > 0)] = cv2.GC_BGD
+        tri[cores[name] > 0] = cv2.GC_FGD
+        bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+        cv2.grabCut(np.ascontiguousarray(crop[..., ::-1]), tri, None, bgd, fgd, GRABCUT_ITERATIONS,
+                    cv2.GC_INIT_WITH_MASK)
+        visible[name] = ((tri == cv2.GC_FGD) | (tri == cv2.GC_PR_FGD)) & pm_c
+    both = visible["upper"] & visible["lower"]
+    visible["upper"] &= ~(both & (rows > waist_y))
+    visible["lower"] &= ~(both & (rows <= waist_y))
+
+    layout = "upper+lower"
+    if cores["upper"].any() and cores["lower"].any():
+        lab = cv2.cvtColor(crop, cv2.COLOR_RGB2LAB).astype(np.float64)
+        d = np.linalg.norm(np.median(lab[cores["upper"] > 0], 0) - np.median(lab[cores["lower"] > 0], 0))
+        if d < SAME_COLOUR_LAB:
+            layout = "full"
+
+    def to_full(m):
+        out = np.zeros((h, w), bool)
+        out[y0:y1, x0:x1] = cv2.resize(m.astype(np.uint8), (x1 - x0, y1 - y0),
+                                       interpolation=cv2.INTER_NEAREST) > 0
+        return out & pm
+
+    upper, lower = to_full(visible["upper"]), to_full(visible["lower"])
+
+    def amodal(vis_mask, body_part):
+        if body_part is None or not vis_mask.any():
+            return vis_mask.copy()
+        r = np.nonzero(vis_mask.any(axis=1))[0]
+        band = np.zeros_like(vis_mask)
+        band[r.min():r.max() + 1] = True
+        return vis_mask | (body_part & band)
+
+    upper_a, lower_a = amodal(upper, torso_mask_body), amodal(lower, legs_mask_body)
+    if layout == "full":
+        full, full_a = upper | lower, upper_a | lower_a
+        return GarmentMasks(empty, empty, empty, empty, full, full_a, layout, "auto")
+    return GarmentMasks(upper, upper_a, lower, lower_a, empty, empty, layout, "auto")
+
+
+def masks_from_labels(labels: np.ndarray) -> GarmentMasks:
+    """User override: a label image (:data:`LABELS`: 1 upper, 2 lower, 3 full). Amodal = visible."""
+    lab = np.asarray(labels)
+    u, lo, f = lab == LABELS["upper"], lab == LABELS["lower"], lab == LABELS["full"]
+    layout = "full" if f.any() and not (u.any() or lo.any()) else "upper+lower"
+    return GarmentMasks(u, u.copy(), lo, lo.copy(), f, f.copy(), layout, "user")
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """|a & b| / |a | b| of two boolean masks (1.0 when both are empty)."""
+    a, b = np.asarray(a, bool), np.asarray(b, bool)
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0

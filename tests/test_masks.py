@@ -1,0 +1,69 @@
+"""Garment masks: IoU metric, user override, automatic masks on a synthetic two-colour person."""
+
+import numpy as np
+
+from garverse.body.keypoints import K
+from garverse.recon.masks import LABELS, garment_masks, mask_iou, masks_from_labels
+
+
+def test_mask_iou_hand_computed():
+    a = np.zeros((4, 4), bool)
+    b = np.zeros((4, 4), bool)
+    a[:2] = True   # 8 px
+    b[1:3] = True  # 8 px, 4 shared
+    assert mask_iou(a, b) == 4 / 12
+    assert mask_iou(a, a) == 1.0 and mask_iou(a, ~a) == 0.0
+    assert mask_iou(np.zeros((2, 2), bool), np.zeros((2, 2), bool)) == 1.0
+
+
+def test_user_labels_override():
+    lab = np.zeros((5, 5), np.uint8)
+    lab[:2] = LABELS["upper"]
+    lab[3:] = LABELS["lower"]
+    m = masks_from_labels(lab)
+    assert m.source == "user" and m.upper_visible[:2].all() and m.lower_visible[3:].all()
+    np.testing.assert_array_equal(m.label_image(), lab)
+
+
+def _synthetic_person(top=(200, 30, 30), bottom=(30, 30, 200)):
+    """A 200x120 'person': red shirt rows 40-110, blue trousers rows 110-190, skin head."""
+    h, w = 200, 120
+    rgb = np.full((h, w, 3), 235, np.uint8)
+    rng = np.random.default_rng(0)
+    person = np.zeros((h, w), bool)
+    person[40:110, 30:90] = True
+    person[110:190, 35:85] = True
+    person[10:40, 48:72] = True
+    rgb[40:110, 30:90] = top
+    rgb[110:190, 35:85] = bottom
+    rgb[10:40, 48:72] = (230, 180, 150)
+    rgb = np.clip(rgb.astype(int) + rng.integers(-8, 8, rgb.shape), 0, 255).astype(np.uint8)
+    kp = np.zeros((23, 2))
+    vis = np.zeros(23)
+    for name, (u, v) in {"nose": (60, 25), "left_shoulder": (80, 45), "right_shoulder": (40, 45),
+                         "left_hip": (72, 108), "right_hip": (48, 108), "left_knee": (72, 150),
+                         "right_knee": (48, 150), "left_ankle": (72, 185), "right_ankle": (48, 185)}.items():
+        kp[K[name]] = (u, v)
+        vis[K[name]] = 1.0
+    return rgb, person, kp, vis
+
+
+def test_automatic_masks_two_garments():
+    rgb, person, kp, vis = _synthetic_person()
+    m = garment_masks(rgb, person, kp, vis)
+    truth_upper = np.zeros_like(person)
+    truth_upper[40:110, 30:90] = True
+    truth_lower = np.zeros_like(person)
+    truth_lower[110:190, 35:85] = True
+    assert m.layout == "upper+lower"
+    assert mask_iou(m.upper_visible, truth_upper) > 0.85
+    assert mask_iou(m.lower_visible, truth_lower) > 0.85
+    assert not (m.upper_visible & m.lower_visible).any()
+    assert not m.upper_visible[10:38].any()  # the face is not garment
+
+
+def test_same_colour_is_full_length():
+    rgb, person, kp, vis = _synthetic_person(bottom=(200, 30, 30))
+    m = garment_masks(rgb, person, kp, vis)
+    assert m.layout == "full" and m.full_visible.sum() > 0.7 * (person[40:190].sum())
+    assert not m.upper_visible.any()

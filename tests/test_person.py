@@ -1,0 +1,93 @@
+"""Person detection + MediaPipe boundary on real photos, and the CLI end to end / on bad input."""
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+pytestmark = pytest.mark.skipif(not (REAL / "ryota.png").is_file(), reason="shared real photos absent")
+
+
+def _ryota():
+    from garverse.io.image import load_image
+
+    return load_image(REAL / "ryota.png").rgb
+
+
+def test_landmarks_in_our_conventions():
+    from garverse.recon.person import MP, run_pose
+
+    rgb = _ryota()
+    obs = run_pose(rgb)
+    gt = np.asarray(Image.open(REAL / "ryota_mask.png").convert("L")) > 127
+    # facing the camera: the subject's left shoulder is on the image right, the head is up
+    assert obs.landmarks_uv[MP["left_shoulder"], 0] > obs.landmarks_uv[MP["right_shoulder"], 0]
+    assert obs.directions_camera[MP["nose"], 1] < obs.directions_camera[MP["left_hip"], 1]
+    assert obs.directions_camera[MP["left_shoulder"], 0] > obs.directions_camera[MP["right_shoulder"], 0]
+    for name in ("nose", "left_hip", "right_knee", "left_ankle"):
+        u, v = obs.landmarks_uv[MP[name]]
+        assert gt[int(v), int(u)], name
+    from garverse.recon.masks import mask_iou
+
+    assert mask_iou(obs.mask >= 0.5, gt) > 0.9
+
+
+def test_two_people_side_by_side_found():
+    from garverse.recon.detect import find_people
+
+    rgb = _ryota()
+    two = np.concatenate([rgb, rgb[:, ::-1]], axis=1)
+    people, _ = find_people(two)
+    assert len(people) == 2
+    centres = sorted((p.landmark_box[0] + p.landmark_box[2]) / 2 for p in people)
+    assert centres[0] < 512 < centres[1]
+
+
+def _args(photo, out, **kw):
+    return argparse.Namespace(photo=str(photo), out=str(out), person=0, person_mask=None,
+                              garment_mask=None, max_side=None, iterations=kw.get("iterations"))
+
+
+def test_cli_writes_everything(tmp_path):
+    from garverse.cli.body import run
+    from garverse.core.body import BodyParams
+    from garverse.core.camera import PerspectiveCamera
+
+    out = tmp_path / "ryota"
+    assert run(_args(REAL / "ryota.png", out, iterations=25)) == 0
+    for name in ("body.ply", "params.json", "camera.json", "masks.png", "overlay.png", "report.json",
+                 "person_mask.png", "manifest.json", "masks/upper_visible.png"):
+        assert (out / name).is_file(), name
+    cam = PerspectiveCamera.from_dict(json.loads((out / "camera.json").read_text()))
+    params = BodyParams.from_dict(json.loads((out / "params.json").read_text()))
+    report = json.loads((out / "report.json").read_text())
+    assert cam.width == 512 and params.pose_rotvec.shape[1:] == (104, 3)
+    assert set(report["timings_s"]) >= {"detect_and_pose", "body_fit", "garment_masks", "total"}
+    labels = np.asarray(Image.open(out / "masks.png"))
+    assert (labels == 1).sum() > 5000 and (labels == 2).sum() > 5000  # hoodie and trousers
+
+
+@pytest.mark.parametrize("kind", ["not_image", "truncated", "blank", "no_person"])
+def test_cli_bad_input_leaves_nothing(tmp_path, kind):
+    from garverse.cli.body import main
+
+    p = tmp_path / "in.png"
+    if kind == "not_image":
+        p.write_text("not an image")
+    elif kind == "truncated":
+        Image.open(REAL / "ryota.png").convert("RGB").save(tmp_path / "full.jpg")
+        p = tmp_path / "t.jpg"
+        p.write_bytes((tmp_path / "full.jpg").read_bytes()[:3000])
+    elif kind == "blank":
+        Image.fromarray(np.full((300, 300, 3), 200, np.uint8)).save(p)
+    else:  # smooth noise: an image, but nobody in it
+        rng = np.random.default_rng(0)
+        Image.fromarray(rng.integers(0, 255, (300, 300, 3), dtype=np.uint8)).save(p)
+    out = tmp_path / "out"
+    assert main([str(p), "--out", str(out)]) == 2
+    assert not out.exists()
+    assert [x.name for x in tmp_path.iterdir() if x.name.startswith(".out")] == []
