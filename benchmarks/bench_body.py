@@ -1,6 +1,7 @@
 """Benchmark of ``garverse body`` on the real photos (issue 4): timings and accuracy.
 
     .venv/bin/python benchmarks/bench_body.py [--runs 3] [--out /tmp/garverse_bench_body]
+    .venv/bin/python benchmarks/bench_body.py --synthetic SYNTH_DIR [--out DIR]
 
 Prints, per photo, the median over runs of each step's wall time, and:
 * coco_000000000785: PCK@0.1 of the fitted body's projected 17 COCO keypoints against the ground
@@ -8,7 +9,19 @@ Prints, per photo, the median over runs of each step's wall time, and:
   distances of the ground truth (pixels); the same for MediaPipe's own landmarks (the ceiling of a
   fit to them); person-mask IoU against the COCO polygon;
 * ryota: person-mask IoU against ryota_mask.png.
-Overlays are left in the output directory.
+Overlays are left in the output directory. Wall times are inflated by other load on a shared
+machine, so the process CPU time of each photo and the load average are printed beside them.
+
+``--synthetic DIR`` (a ``garverse synth`` output with renders) instead runs the body stage on every
+``DIR/fine/<category>/<i>/renders/view_XX/image.png`` and compares with the true body and masks:
+* MPJPE (mm) over :data:`MPJPE_JOINTS` (anny bone heads: hips, knees, ankles, shoulders, elbows,
+  wrists, neck, head), each body in its own camera's frame (fitting camera / render camera), after
+  subtracting the hip midpoint (root): mean_j |x_j - y_j|; PA-MPJPE the same after the similarity
+  (rotation, translation, scale) Procrustes alignment of the fitted joints onto the true ones;
+* garment-mask IoU of the category's mask (top/coat -> upper, skirt/pant -> lower, dress -> full;
+  when the predicted layout differs, e.g. "full" for a top, the predicted mask of that layout is
+  used, so a layout error costs IoU) against the rendered target-garment ``mask_visible.png``
+  (visible) and ``mask_amodal.png`` (amodal).
 """
 
 from __future__ import annotations
@@ -17,6 +30,7 @@ import argparse
 import json
 import os
 import statistics
+import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -50,23 +64,141 @@ def pck(pred_uv, kp, frac=0.1):
     return float((err[v] < frac * torso).mean()), err
 
 
+#: anny bones whose heads are the joints of the synthetic MPJPE.
+MPJPE_JOINTS = ("upperleg01.L", "upperleg01.R", "lowerleg01.L", "lowerleg01.R", "foot.L", "foot.R",
+                "upperarm01.L", "upperarm01.R", "lowerarm01.L", "lowerarm01.R", "wrist.L", "wrist.R",
+                "neck01", "head")
+#: Below this person-mask IoU with the rendered person, the person found is someone else (a person
+#: in the background photo, e.g. the astronaut) and the view counts as a detection failure.
+WRONG_PERSON_MASK_IOU = 0.5
+CATEGORY_PART = {"top": "upper", "coat": "upper", "skirt": "lower", "pant": "lower", "dress": "full"}
+
+
+def mpjpe_mm(pred: np.ndarray, true: np.ndarray, root: list[int]) -> tuple[float, float]:
+    """(MPJPE, PA-MPJPE) in mm of (N, 3) metre joints; MPJPE root-aligned on the mean of ``root``."""
+    from garverse.body.joint_errors import mpjpe, pa_mpjpe
+
+    return 1000 * mpjpe(pred, true, root), 1000 * pa_mpjpe(pred, true)
+
+
+def _joints_camera(body, params, world_to_camera) -> np.ndarray:
+    with torch.no_grad():
+        j = body.forward(params).joints_posed[0].double().numpy()
+    j = j[[body.bone_index(b) for b in MPJPE_JOINTS]]
+    w2c = np.asarray(world_to_camera, np.float64)
+    return j @ w2c[:3, :3].T + w2c[:3, 3]
+
+
+def run_synthetic(root: Path, out: Path) -> None:
+    from garverse.body.anny_body import get_body
+    from garverse.recon.detect import _box_iou
+    from garverse.core.body import BodyParams
+    from garverse.recon.body_stage import body_part_masks, process_photo, render_overlay
+
+    body = get_body()
+    rows = []
+    views = sorted(root.glob("fine/*/*/renders/view_*/image.png"))
+    if not views:
+        raise SystemExit(f"no renders under {root}/fine/*/*/renders/view_*/image.png")
+    for img_path in views:
+        view = img_path.parent
+        sample = view.parent.parent
+        cat = sample.parent.name
+        key = f"{cat}/{sample.name}/{view.name}"
+        labels = np.asarray(Image.open(view / "labels.png"))
+        try:
+            res = process_photo(img_path, BodyStageConfig())
+            # backgrounds are real photos that may show people (the astronaut): like COCO's
+            # annotation, the truth names the person to evaluate -- the one whose landmark box
+            # best overlaps the rendered person's box
+            ys, xs = np.nonzero(labels > 0)
+            truth_box = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+            overlaps = [_box_iou(b, truth_box) for b in res.people_boxes]
+            best = int(np.argmax(overlaps))
+            if best != 0:
+                print(f"{key}: {res.num_people} people found, evaluating #{best} (the rendered one)")
+                res = process_photo(img_path, BodyStageConfig(person=best))
+            person_iou = mask_iou(res.person_mask, labels > 0)
+            if person_iou < WRONG_PERSON_MASK_IOU:
+                raise ValueError(f"the rendered person was not found (person-mask IoU {person_iou:.2f} "
+                                 f"with the rendered one; {res.num_people} person(s) found)")
+        except ValueError as exc:  # no person found, or only people of the background photo
+            print(f"{key}: failed: {exc}")
+            rows.append({"key": key, "category": cat, "failed": True, "reason": str(exc)})
+            continue
+        true_params = BodyParams.from_dict(json.loads((sample / "body.json").read_text()))
+        cam = json.loads((view / "render.json").read_text())["camera"]
+        jt = _joints_camera(body, true_params, cam["world_to_camera"])
+        jp = _joints_camera(body, res.fit.params, res.fit.camera.world_to_camera)
+        root_ids = [MPJPE_JOINTS.index("upperleg01.L"), MPJPE_JOINTS.index("upperleg01.R")]
+        e, pa = mpjpe_mm(jp, jt, root_ids)
+        part = CATEGORY_PART[cat]
+        m = res.masks
+        if m.layout == "full":
+            part = "full"
+        elif part == "full":  # a dress read as top + skirt
+            part = "upper+lower"
+
+        def pred(kind):
+            if part == "upper+lower":
+                return getattr(m, f"upper_{kind}") | getattr(m, f"lower_{kind}")
+            return getattr(m, f"{part}_{kind}")
+
+        vis_t = np.asarray(Image.open(view / "mask_visible.png")) > 127
+        amo_t = np.asarray(Image.open(view / "mask_amodal.png")) > 127
+        row = {"key": key, "category": cat, "failed": False, "mpjpe_mm": e, "pa_mpjpe_mm": pa,
+               "layout": m.layout, "iou_visible": mask_iou(pred("visible"), vis_t),
+               "iou_amodal": mask_iou(pred("amodal"), amo_t),
+               "unseen_keypoints": len(res.fit.unseen_keypoints), "seconds": sum(
+                   v for k, v in res.timings_s.items() if "." not in k)}
+        rows.append(row)
+        print(f"{key}: MPJPE {e:.0f} mm, PA-MPJPE {pa:.0f} mm, layout {m.layout}, IoU visible "
+              f"{row['iou_visible']:.3f} amodal {row['iou_amodal']:.3f}")
+        outline, _, _ = body_part_masks(res.fit, body.faces, body.skin_weights.numpy(), body.bone_labels,
+                                        res.image.size)
+        (out / "synthetic").mkdir(parents=True, exist_ok=True)
+        Image.fromarray(render_overlay(res, outline)).save(out / "synthetic" / (key.replace("/", "_") + ".png"))
+    ok = [r for r in rows if not r["failed"]]
+    print(f"\nsynthetic: {len(ok)} of {len(rows)} views fitted (failures excluded from the means)")
+    for cat in sorted({r["category"] for r in rows}) + ["all"]:
+        sel = [r for r in ok if cat in ("all", r["category"])]
+        if not sel:
+            continue
+        f = {k: np.mean([r[k] for r in sel]) for k in ("mpjpe_mm", "pa_mpjpe_mm", "iou_visible", "iou_amodal")}
+        print(f"  {cat:6s} n={len(sel):2d}  MPJPE {f['mpjpe_mm']:.0f} mm  PA-MPJPE {f['pa_mpjpe_mm']:.0f} mm  "
+              f"mask IoU visible {f['iou_visible']:.3f} amodal {f['iou_amodal']:.3f}  "
+              f"layouts {dict(zip(*np.unique([r['layout'] for r in sel], return_counts=True)))}")
+    (out / "synthetic").mkdir(parents=True, exist_ok=True)
+    (out / "synthetic" / "results.json").write_text(json.dumps(rows, indent=1))
+    print(f"  overlays and results.json: {out / 'synthetic'}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--out", default="/tmp/garverse_bench_body")
     ap.add_argument("--data", default=str(DATA))
+    ap.add_argument("--synthetic", default=None, help="garverse synth output directory (with renders)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     data = Path(args.data)
     out = Path(args.out)
+    if args.synthetic:
+        run_synthetic(Path(args.synthetic), out)
+        return
     for name in ("coco_000000000785.jpg", "ryota.png"):
         timings: dict[str, list[float]] = {}
+        cpu = []
         for r in range(args.runs):
+            c0 = time.process_time()
             rep = run_body_stage(data / name, out / Path(name).stem, BodyStageConfig())
+            cpu.append(time.process_time() - c0)
             for k, v in rep["timings_s"].items():
                 timings.setdefault(k, []).append(v)
         med = {k: round(statistics.median(v), 3) for k, v in timings.items()}
         print(f"{name}: median of {args.runs} runs (s): {json.dumps(med)}")
+        print(f"  process CPU time per photo (median): {statistics.median(cpu):.2f} s; "
+              f"load average {os.getloadavg()[0]:.2f}")
         person = np.asarray(Image.open(out / Path(name).stem / "person_mask.png")) > 127
         if name.startswith("coco"):
             kp, poly = coco_truth(data / "coco_000000000785.json")

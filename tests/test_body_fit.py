@@ -67,3 +67,19 @@ def test_partial_view_reports_unseen(body, synthetic):
     seen = vis > 0
     torso = np.linalg.norm(uv[K["left_shoulder"]] - uv[K["right_hip"]])
     assert np.median(np.linalg.norm(res.keypoints_uv - uv, axis=1)[seen]) < 0.08 * torso
+
+
+def test_min_rotation_takes_a_to_b_without_twist():
+    from garverse.body.fit import _min_rotation
+
+    rng = np.random.default_rng(2)
+    for a, b in [rng.normal(size=(2, 3)), (np.array([0, 0, 1.0]), np.array([0, 0, -1.0])),
+                 (np.array([1.0, 0, 0]), np.array([1.0, 0, 0]))]:
+        a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+        r = _min_rotation(a, b)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(r) == pytest.approx(1.0)
+        np.testing.assert_allclose(r @ a, b, atol=1e-12)
+        axis = np.cross(a, b)
+        if np.linalg.norm(axis) > 1e-9:  # swing only: the common normal stays put
+            np.testing.assert_allclose(r @ axis, axis, atol=1e-12)

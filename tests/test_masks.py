@@ -67,3 +67,20 @@ def test_same_colour_is_full_length():
     m = garment_masks(rgb, person, kp, vis)
     assert m.layout == "full" and m.full_visible.sum() > 0.7 * (person[40:190].sum())
     assert not m.upper_visible.any()
+
+
+def test_waist_up_view_finds_upper_and_reports_lower_unseen():
+    """A waist-up photo (astronaut-like): hips and legs out of view -> upper mask from the shoulders
+    alone, lower garment empty and reported unseen (not absent)."""
+    rgb, person, kp, vis = _synthetic_person()
+    rgb, person = rgb[:100].copy(), person[:100].copy()  # cut at row 100, above the hips
+    vis = vis.copy()
+    for name in ("left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle"):
+        vis[K[name]] = 0.0
+    m = garment_masks(rgb, person, kp, vis)
+    truth_upper = np.zeros_like(person)
+    truth_upper[40:100, 30:90] = True
+    assert m.unseen == ("lower",)
+    assert not m.lower_visible.any() and not m.full_visible.any()
+    assert mask_iou(m.upper_visible, truth_upper) > 0.8
+    assert not m.upper_visible[10:38].any()

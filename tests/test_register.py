@@ -11,7 +11,8 @@ from garverse.core.mesh import TriMesh
 from garverse.evaluate.fixtures import skirt_template
 from garverse.evaluate.protocol import TargetSpec, run_protocol
 from garverse.register import (REGISTRATION_PRESETS, BoundaryTarget, NicpConfig, RegistrationConfig,
-                               RegistrationInputError, fit_strip, nicp, register_garment)
+                               RegistrationInputError, fit_strip, nicp, register_garment, rim_curve_from_band,
+                               similarity_from_correspondences)
 
 ROWS, COLS = 16, 40
 GT_SHAPE = dict(fold_amplitude_m=0.02, num_folds=5, tilt_m=0.04, hem_wave_m=0.03, length_m=0.6, hem_radius_m=0.3)
@@ -77,10 +78,15 @@ def test_register_preserves_topology_and_improves(coarse, gt):
     assert after < 0.3 * before
 
 
-def test_protocol_bars_noise_free(coarse, gt):
-    r = run_protocol(coarse, gt, TargetSpec(voxel_size_m=0.008), FAST, num_samples=10_000)
+@pytest.mark.parametrize("kind", ["curve", "band"])
+def test_protocol_bars_noise_free(coarse, gt, kind):
+    # band: the target surface inside 15 mm tubes around the true boundaries, closed by caps; the
+    # rim extraction must find the crease (the strip-to-band fit alone left ~11 mm on the templates)
+    r = run_protocol(coarse, gt, TargetSpec(voxel_size_m=0.008), FAST, boundary_kind=kind, num_samples=10_000)
     d = r.as_dict()
     assert d["boundary_error_median_mm"] < 5.0
+    if kind == "band":
+        assert d["rim_error_median_mm"] < 3.0 and d["crease_fraction"] > 0.9
     assert d["chamfer_reduction"] >= 0.70
     assert d["after"]["normal_consistency"] > d["before"]["normal_consistency"] - 0.01
 
@@ -130,3 +136,93 @@ def test_bad_inputs_raise_clear_errors(coarse, gt):
         register_garment(coarse.mesh, gt, t)
     with pytest.raises(ValueError, match="NaN"):
         BoundaryTarget("hem", np.full((5, 3), np.nan))
+
+
+def _rotation(axis, angle_deg):
+    a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    t = np.deg2rad(angle_deg)
+    return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
+
+
+def test_similarity_from_correspondences_exact(rng):
+    x = rng.normal(size=(50, 3))
+    r, s, t = _rotation((1.0, -2.0, 0.5), 40.0), 1.7, np.array([0.3, -4.0, 2.0])
+    sim = similarity_from_correspondences(x, s * x @ r.T + t)
+    np.testing.assert_allclose(sim.rotation, r, atol=1e-12)
+    assert sim.scale == pytest.approx(s, rel=1e-12) and sim.rotation_angle_deg == pytest.approx(40.0, abs=1e-9)
+    np.testing.assert_allclose(sim.translation, t, atol=1e-12)
+    rigid = similarity_from_correspondences(x, x @ r.T + t, with_scale=False)
+    assert rigid.scale == 1.0
+    np.testing.assert_allclose(rigid.apply(x), x @ r.T + t, atol=1e-12)
+    # a mirrored target: the best *proper* rotation, never a reflection
+    mirrored = similarity_from_correspondences(x, x * np.array([1.0, 1.0, -1.0]))
+    assert np.linalg.det(mirrored.rotation) == pytest.approx(1.0, abs=1e-12)
+    with pytest.raises(ValueError, match="collinear"):
+        similarity_from_correspondences(np.outer(np.arange(5.0), [1.0, 2.0, 3.0]), rng.normal(size=(5, 3)))
+
+
+def _l_band(radius=0.25, tube=0.015, bevel=0.0, n=6000, seed=0):
+    """Band of a closed drum around its rim circle (radius ``radius`` at z = 0): the wall
+    z in [-tube, 0] and the cap annulus [radius - tube, radius], the corner cut by ``bevel``
+    (as marching cubes rounds it); the true rim is the sharp corner."""
+    g = np.random.default_rng(seed)
+    th = g.uniform(0, 2 * np.pi, n)
+    u = g.uniform(bevel, tube, n)
+    wall = g.random(n) < 0.5
+    rad = np.where(wall, radius, radius - u)
+    z = np.where(wall, -u, 0.0)
+    b = g.uniform(0, 1, n // 4)  # the bevel: a 45-degree chamfer joining (r, -bevel) and (r - bevel, 0)
+    th_b = g.uniform(0, 2 * np.pi, n // 4)
+    rad = np.r_[rad, radius - bevel * b]
+    z = np.r_[z, -bevel * (1 - b)]
+    th = np.r_[th, th_b]
+    return np.stack([rad * np.cos(th), rad * np.sin(th), z], 1)
+
+
+def _circle(radius, n=512):
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.stack([radius * np.cos(t), radius * np.sin(t), np.zeros(n)], 1)
+
+
+@pytest.mark.parametrize("axis_known", [True, False])
+def test_rim_curve_from_band_finds_sharp_corner(axis_known):
+    band = _l_band(bevel=0.004)
+    rim, crease = rim_curve_from_band(band, _circle(0.25) if axis_known else None)
+    err = np.hypot(np.hypot(rim[:, 0], rim[:, 1]) - 0.25, rim[:, 2])
+    # the bevel's nearest point is 4 / (2 sqrt 2) = 1.4 mm off the corner; the leg lines meet at it
+    assert crease > 0.95
+    assert np.median(err) < 3e-4 and err.max() < 1e-3
+    # the rim goes all around the loop
+    ang = np.sort(np.arctan2(rim[:, 1], rim[:, 0]))
+    assert np.diff(np.r_[ang, ang[0] + 2 * np.pi]).max() < 0.1
+
+
+def test_rim_curve_from_flat_band_falls_back_to_axis():
+    # no crease (garment and cap coplanar): the rim is the axis projected onto the band
+    g = np.random.default_rng(1)
+    th, rad = g.uniform(0, 2 * np.pi, 5000), g.uniform(0.235, 0.265, 5000)
+    band = np.stack([rad * np.cos(th), rad * np.sin(th), np.full(5000, 0.01)], 1)
+    rim, crease = rim_curve_from_band(band, _circle(0.25))
+    assert crease < 0.05
+    np.testing.assert_allclose(rim[:, 2], 0.01, atol=1e-9)
+    np.testing.assert_allclose(np.hypot(rim[:, 0], rim[:, 1]), 0.25, atol=2e-3)
+
+
+def test_prealignment_recovers_known_similarity():
+    # target = the (asymmetric) template under a known similarity: the pre-alignment on the fitted
+    # boundary strips must find it, and the registration must land on the moved template
+    tpl = skirt_template(ROWS, COLS, tilt_m=0.05, hem_wave_m=0.04)
+    r, s, t = _rotation((1.0, 0.5, 0.2), 12.0), 1.15, np.array([0.05, -0.03, 0.04])
+    moved = s * tpl.mesh.vertices @ r.T + t
+    target = tpl.mesh.with_vertices(moved)
+    targets = {b.name: BoundaryTarget(b.name, moved[b.vertex_indices]) for b in tpl.boundaries}
+    res = register_garment(tpl, target, targets, FAST)
+    sim = res.prealignment
+    assert sim is not None
+    assert np.rad2deg(np.arccos(np.clip((np.trace(sim.rotation.T @ r) - 1) / 2, -1, 1))) < 0.5
+    assert sim.scale == pytest.approx(s, rel=0.01)
+    assert np.linalg.norm(sim.apply(tpl.mesh.vertices) - moved, axis=1).max() < 0.01
+    err = np.linalg.norm(res.mesh.vertices - moved, axis=1)
+    assert np.median(np.linalg.norm(tpl.mesh.vertices - moved, axis=1)) > 0.05
+    assert np.median(err) < 2e-3

@@ -1,4 +1,5 @@
-"""CLI entry points of register and evaluate, called through their own parsers (no dispatcher)."""
+"""CLI entry points of register and evaluate, through the ``garverse`` dispatcher (in process, and
+the installed console script for the bad-input path) and through their own parsers."""
 
 import argparse
 import json
@@ -27,17 +28,54 @@ def files(tmp_path):
 
 
 def test_register_cli_writes_mesh_report_manifest(files):
-    from garverse.cli import register
+    from garverse.cli.main import main
 
     d, coarse = files
-    args = _parse(register, ["register", "--template", str(d / "template.ply"), "--target", str(d / "target.ply"),
-                             "--target-boundaries", str(d / "b.npz"), "--out", str(d / "out")])
-    assert register.run(args) == 0
+    argv = ["register", "--template", str(d / "template.ply"), "--target", str(d / "target.ply"),
+            "--target-boundaries", str(d / "b.npz"), "--out", str(d / "out")]
+    assert main(argv) == 0
     out = read_mesh(d / "out" / "registered.ply")
     np.testing.assert_array_equal(out.faces, coarse.mesh.faces)
     report = json.loads((d / "out" / "report.json").read_text())
     assert report["topology_preserved"] is True
+    # the target is the template's topology with mild folds: the registration lands on it
+    gt = read_mesh(d / "target.ply")
+    assert np.median(np.linalg.norm(out.vertices - gt.vertices, axis=1)) < 0.01
+    assert report["prealignment"]["scale"] > 0
     assert json.loads((d / "out" / "manifest.json").read_text())["stage"] == "register"
+
+
+def test_dispatcher_bad_input_one_line_exit_2(files, capsys):
+    from garverse.cli.main import main
+
+    d, _ = files
+    base = ["register", "--template", str(d / "template.ply"), "--target", str(d / "target.ply"), "--out", str(d / "out")]
+    np.savez(d / "bad.npz", hem=np.zeros((2, 3)), waist=np.zeros((5, 3)))
+    for extra, needle in (([], "missing boundary annotations"), (["--target-boundaries", str(d / "nope.npz")],
+                          "cannot read boundary annotations"), (["--target-boundaries", str(d / "bad.npz")], "(K>=3, 3)"),
+                          (["--target-boundaries", str(d / "b.npz"), "--category", "hat"], "hat")):
+        assert main(base + extra) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("garverse register: error:") and needle in err
+        assert not (d / "out").exists()
+
+
+def test_console_script_bad_input(files):
+    # the installed entry point (not just main()): one line on stderr, exit 2, nothing written
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = Path(sys.executable).parent / "garverse"
+    if not exe.exists():
+        pytest.skip("garverse console script not installed beside this interpreter")
+    d, _ = files
+    p = subprocess.run([str(exe), "register", "--template", str(d / "template.ply"), "--target", str(d / "missing.ply"),
+                        "--target-boundaries", str(d / "b.npz"), "--out", str(d / "out")],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert p.stderr.count("\n") == 1 and "missing.ply" in p.stderr
+    assert not (d / "out").exists()
 
 
 @pytest.mark.parametrize("problem", ["no_boundaries", "nan_target", "scale"])

@@ -45,6 +45,11 @@ def test_manifest_schema(run_dir):
         for key, rec in dbm["items"].items():
             assert rec["database"] == db and rec["category"] == CATEGORY
             d = root / db / key
+            if db == "fine":
+                from garverse.garment.style import style_space
+
+                assert list(rec["style"]) == list(style_space(CATEGORY).names)
+                assert set(rec["sources"]) == {"style", "style_weights", "detail", "deformation"}
             for f in rec["files"].values():
                 for name in (f if isinstance(f, list) else [f]):
                     assert (d / name).is_file()

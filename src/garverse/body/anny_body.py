@@ -22,6 +22,10 @@ logger = logging.getLogger(__name__)
 
 @functools.lru_cache(maxsize=1)
 def _load_anny():
+    import warp
+
+    # anny initialises warp for its skinning kernels; keep warp's start-up banner out of our logs.
+    warp.config.log_level = getattr(warp, "LOG_WARNING", 30)
     import anny  # heavy: imported where used
 
     model = anny.Anny(skinning_method="lbs").to(torch.float32)

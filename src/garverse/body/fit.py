@@ -28,10 +28,21 @@ Energy (all terms batched over B hypotheses, torch, L-BFGS):
 
 Keypoints whose visibility is below 0.5 (or outside the image) are reported as unseen; the body
 there follows the prior.
+
+Optimisation (speed: ~0.6-1 s on one idle core): the fit rotates only :data:`FIT_BONES` (20 bones:
+root, spine, neck, head, clavicles, shoulders, elbows, hips, knees, ankles), so forward kinematics
+and skinning run on a rig collapsed onto them (``garverse.body.reduced_rig``, exact), keypoints come
+from precomputed regressor moments (no skinning of the 8.8k regressor vertices) and only
+``num_silhouette_vertices`` vertices are skinned for the silhouette. Initialisation in closed form:
+root rotation from MediaPipe's metric torso, depth from metric vs pixel bone lengths, translation
+through the hip (or shoulder) midpoint's ray; optionally limbs along MediaPipe's metric bone
+directions. Then three L-BFGS stages: global placement (root rotation + translation), pose with
+the mean shape, and a short one that also moves the phenotypes (full rest model each step).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -39,7 +50,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from garverse.body.anny_body import AnnyBody, lbs
+from garverse.body import reduced_rig
+from garverse.body.anny_body import AnnyBody
 from garverse.body.keypoints import COCO23_LABELS, K, keypoint_weights
 from garverse.body.poses import JointLimits, _rest_offsets_deg
 from garverse.core.body import BodyParams
@@ -53,7 +65,7 @@ WORLD_TO_CAMERA_ROTATION = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.
 
 #: Bones whose rotation is fitted (others stay at rest). The root carries the global orientation.
 FIT_BONES: tuple[str, ...] = (
-    "root", "spine04", "spine02", "spine01", "neck01", "head",
+    "root", "spine05", "spine04", "spine03", "spine02", "spine01", "neck01", "head",
     "clavicle.L", "clavicle.R", "upperarm01.L", "upperarm01.R", "lowerarm01.L", "lowerarm01.R",
     "upperleg01.L", "upperleg01.R", "lowerleg01.L", "lowerleg01.R", "foot.L", "foot.R",
 )
@@ -73,13 +85,19 @@ SEEN_VISIBILITY = 0.5
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Body-fit settings (defaults run in ~1-2 s on one CPU core)."""
+    """Body-fit settings (defaults run in ~0.6-1 s on one idle CPU core)."""
 
     fov_long_side_deg: float = 50.0
     """Assumed horizontal-or-vertical field of view across the longer image side, degrees."""
-    iterations: int = 60
-    """L-BFGS evaluations with the shape fixed (cheap: only the needed vertices are skinned)."""
-    shape_iterations: int = 10
+    init_limbs_from_directions: bool = True
+    """Start arms and legs along MediaPipe's metric bone directions (swing only, clamped to the
+    joint limits) instead of the relaxed standing pose: fewer iterations, fewer local minima
+    (hands on hips stayed at the sides from a standing start)."""
+    global_iterations: int = 10
+    """L-BFGS iterations moving only the root rotation and translation (first stage)."""
+    iterations: int = 40
+    """L-BFGS iterations of the pose with the shape fixed (cheap: only the needed vertices are skinned)."""
+    shape_iterations: int = 8
     """L-BFGS evaluations that also move the phenotypes (full forward pass each)."""
     learning_rate: float = 0.06
     w_keypoints: float = 1.0
@@ -108,6 +126,7 @@ class FitResult:
         unseen_keypoints: labels not seen in the photo (fitted from the prior only).
         losses: final value of each energy term.
         seconds: wall time of the fit.
+        timings_s: wall time of each fit step (setup, pose, shape, final_forward), seconds.
     """
 
     params: BodyParams
@@ -118,6 +137,7 @@ class FitResult:
     unseen_keypoints: list[str]
     losses: dict[str, float] = field(default_factory=dict)
     seconds: float = 0.0
+    timings_s: dict[str, float] = field(default_factory=dict)
 
 
 def fitting_camera(width: int, height: int, fov_long_side_deg: float = 50.0) -> PerspectiveCamera:
@@ -196,25 +216,28 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
     s_px = _torso_size_px(keypoints_uv, vis)
     dirs_obs = torch.as_tensor(keypoints_camera, dtype=torch.float32)
 
-    fit_idx = [body.bone_index(b) for b in FIT_BONES]
+    prep = _prepared(body)
+    rig = prep.rig
+    fit_labels = [body.bone_labels[j] for j in rig.bone_indices]  # rig order (parents first)
+    fit_idx = list(rig.bone_indices)
     frames = torch.as_tensor(lim.frames[fit_idx], dtype=torch.float32)
     lower = torch.as_tensor(lim.lower[fit_idx], dtype=torch.float32)
     upper = torch.as_tensor(lim.upper[fit_idx], dtype=torch.float32)
     # relaxed standing in anatomical coordinates relative to the rest pose (prior mean / init)
     offsets = _rest_offsets_deg(body)
-    relaxed = torch.zeros(len(FIT_BONES), 3)
+    relaxed = torch.zeros(len(fit_labels), 3)
     relaxed_deg = {"upperarm01": (0.0, 12.0, 0.0), "lowerarm01": (15.0, 0.0, 0.0),
                    "upperleg01": (0.0, 2.0, 0.0), "lowerleg01": (3.0, 0.0, 0.0)}
-    for i, bone in enumerate(FIT_BONES):
+    for i, bone in enumerate(fit_labels):
         base = bone.split(".")[0]
         if base in relaxed_deg:
             relaxed[i] = torch.tensor(np.deg2rad(np.asarray(relaxed_deg[base]) - offsets[bone]),
                                       dtype=torch.float32)
-    sigma = torch.full((len(FIT_BONES), 3), np.deg2rad(40.0))
-    for i, bone in enumerate(FIT_BONES):
+    sigma = torch.full((len(fit_labels), 3), np.deg2rad(40.0))
+    for i, bone in enumerate(fit_labels):
         if bone.startswith(("spine", "neck", "head", "clavicle")):
             sigma[i] = np.deg2rad(15.0)
-    is_root = torch.tensor([b == "root" for b in FIT_BONES])
+    is_root = torch.tensor([b == "root" for b in fit_labels])
 
     # -- initial global orientation from MediaPipe's metric torso, depth from bone lengths
     def has(*names):
@@ -245,10 +268,12 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
     depth = float(np.median(depths)) if depths else 3.0
     depth = float(np.clip(depth, 0.5, 50.0))
 
-    params0 = body.default_params(1)
     phen_logit = torch.zeros(1, 6, requires_grad=True)
     angles = relaxed.clone()[None]
     angles[0, is_root] = torch.tensor(root_rot, dtype=torch.float32)
+    if config.init_limbs_from_directions:
+        _init_limbs(angles, fit_labels, frames, lower, upper, prep, root_rot, r_wc, kc,
+                    visibility)
     angles.requires_grad_(True)
 
     # anchor: hip midpoint if seen, else shoulder midpoint, else the mean of what is seen
@@ -258,19 +283,22 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
         anchor = ("left_shoulder", "right_shoulder")
     else:
         anchor = None
-    kw = keypoint_weights(body)
+    def local_from_angles(a: torch.Tensor) -> torch.Tensor:
+        """(B, F, 3) anatomical angles (root: a rotation vector) -> local rotation vectors."""
+        local = torch.einsum("jrc,bjr->bjc", frames, a)  # A^T a per fitted bone
+        return torch.where(is_root[None, :, None], a, local)
 
     def pose_from_angles(a: torch.Tensor) -> torch.Tensor:
-        local = torch.einsum("jrc,bjr->bjc", frames, a)  # A^T a per fitted bone
-        local = torch.where(is_root[None, :, None], a, local)
         pose = torch.zeros(a.shape[0], body.num_bones, 3)
-        pose[:, fit_idx] = local
+        pose[:, fit_idx] = local_from_angles(a)
         return pose
 
+    rest = prep.mean_rest
+    m_mean, s_kp = prep.moments(rest["rest_vertices"])
     with torch.no_grad():
-        params0.pose_rotvec = pose_from_angles(angles)
-        st0 = body.forward(params0)
-        kp0 = torch.einsum("kv,bvd->bkd", kw, st0.vertices_posed)[0].double().numpy()
+        rot0, tr0 = reduced_rig.bone_transforms(rig, prep.mean_frames, local_from_angles(angles),
+                                                torch.zeros(1, 3))
+        kp0 = reduced_rig.keypoints_from_moments(m_mean, s_kp, rot0, tr0)[0].double().numpy()
     if anchor is not None:
         a_uv = (np.asarray(keypoints_uv)[K[anchor[0]]] + np.asarray(keypoints_uv)[K[anchor[1]]]) / 2
         a_body = (kp0[K[anchor[0]]] + kp0[K[anchor[1]]]) / 2
@@ -287,6 +315,7 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
     cover_pts = None
     if mask is not None:
         from scipy.ndimage import distance_transform_edt
+        from scipy.spatial import cKDTree
 
         m = np.asarray(mask) >= 0.5
         if m.any():
@@ -295,13 +324,8 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
             ys, xs = np.nonzero(m)
             rng = np.random.default_rng(config.seed)
             pick = rng.choice(len(xs), size=min(config.num_coverage_pixels, len(xs)), replace=False)
-            cover_pts = torch.tensor(np.stack([xs[pick] + 0.5, ys[pick] + 0.5], 1), dtype=torch.float32)
-    sil_vertices = torch.randperm(body.num_vertices, generator=gen)[:config.num_silhouette_vertices]
-    kp_support = torch.nonzero(kw.abs().sum(0) > 0).squeeze(1)
-    subset = torch.unique(torch.cat([kp_support, sil_vertices]))
-    kw_sub = kw[:, subset]
-    sil_in_subset = torch.searchsorted(subset, torch.unique(sil_vertices))
-
+            cover_np = np.stack([xs[pick] + 0.5, ys[pick] + 0.5], 1).astype(np.float32)
+            cover_pts = torch.from_numpy(cover_np)
     pairs = torch.tensor([[K[a], K[b]] for a, b in BONE_PAIRS])
     pair_w = torch.minimum(vis_t[pairs[:, 0]], vis_t[pairs[:, 1]])
     dirs_obs_b = _unit(dirs_obs[pairs[:, 1]] - dirs_obs[pairs[:, 0]])
@@ -329,8 +353,12 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
                                                 grid[:, None], align_corners=False,
                                                 padding_mode="zeros")[:, 0, 0]
             terms["silhouette"] = (d ** 2).mean(-1)
-            dd = torch.cdist(cover_pts[None].expand(vuv.shape[0], -1, -1), vuv)
-            terms["coverage"] = (dd.min(-1).values / s_px).pow(2).mean(-1)
+            # nearest projected vertex of each mask sample: indices from a KD-tree (no gradient
+            # needed), distances in torch; same value and gradient as a min over cdist, ~6x faster
+            nearest = torch.stack([torch.from_numpy(cKDTree(q.detach().numpy()).query(cover_np)[1])
+                                   for q in vuv])
+            nn = torch.gather(vuv, 1, nearest[..., None].expand(-1, -1, 2))
+            terms["coverage"] = (((cover_pts[None] - nn) ** 2).sum(-1) / s_px ** 2).mean(-1)
         else:
             terms["silhouette"] = torch.zeros(kp_world.shape[0])
             terms["coverage"] = torch.zeros(kp_world.shape[0])
@@ -341,44 +369,69 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
         total = sum(w[k] * v for k, v in terms.items())
         return total, terms
 
-    def posed_subset(a, t, rest):
-        params = BodyParams(params0.phenotypes, pose_from_angles(a), t)
-        rbp = rest["rest_bone_poses"]
-        delta = body.pose_to_delta_transforms(params, rbp)
-        bt, _ = body.model.get_bone_transforms(delta, rbp)
-        v = lbs(rest["rest_vertices"][:, subset], body.skin_weights[subset], bt)
-        return v
+    sil_vertices = torch.unique(torch.randperm(body.num_vertices, generator=gen)[:config.num_silhouette_vertices])
+    sil_weights = rig.weights[sil_vertices]
+    sil_rest_mean = rest["rest_vertices"][:, sil_vertices]
 
-    # stage 1: shape fixed at the mean, only the needed vertices skinned; L-BFGS with a Wolfe line
-    # search converges in far fewer evaluations than Adam on this small least-squares problem
-    with torch.no_grad():
-        rest = body._rest_model(torch.full((1, 6), 0.5))
+    def posed(a, t, frames, moments, sil_rest):
+        """Keypoints (B, 23, 3) and silhouette vertices (B, S, 3), world frame."""
+        rot, tr = reduced_rig.bone_transforms(rig, frames, local_from_angles(a), t)
+        kp = reduced_rig.keypoints_from_moments(moments[0], moments[1], rot, tr)
+        return kp, reduced_rig.skin(sil_rest, sil_weights, rot, tr)
+
+    # stage 1: shape fixed at the mean; L-BFGS with a Wolfe line search converges in far fewer
+    # evaluations than Adam on this small least-squares problem
     terms: dict = {}
     mean_shape = torch.full((1, 6), 0.5)
+    timings: dict[str, float] = {"setup": time.perf_counter() - t_start}
 
     def closure_stage1():
         nonlocal terms
         opt.zero_grad()
-        v = posed_subset(angles, trans, rest)
-        kp = torch.einsum("kv,bvd->bkd", kw_sub, v)
-        total, terms = energy(kp, v[:, sil_in_subset], angles, mean_shape)
+        kp, v = posed(angles, trans, prep.mean_frames, (m_mean, s_kp), sil_rest_mean)
+        total, terms = energy(kp, v, angles, mean_shape)
         total = total.sum()
         total.backward()
         return total
 
+    # stage 0: global placement only (root rotation + translation), limbs at their initial angles
+    t = time.perf_counter()
+    if config.global_iterations > 0:
+        root_angles = angles.detach()[:, is_root].clone().requires_grad_(True)
+        limb_angles = angles.detach()
+
+        def closure_global():
+            nonlocal terms
+            opt.zero_grad()
+            a = torch.where(is_root[None, :, None], root_angles[:, :1].expand_as(limb_angles), limb_angles)
+            kp, v = posed(a, trans, prep.mean_frames, (m_mean, s_kp), sil_rest_mean)
+            total, terms = energy(kp, v, a, mean_shape)
+            total = total.sum()
+            total.backward()
+            return total
+
+        opt = torch.optim.LBFGS([root_angles, trans], lr=1.0, max_iter=config.global_iterations,
+                                history_size=10, line_search_fn="strong_wolfe")
+        opt.step(closure_global)
+        with torch.no_grad():
+            angles[:, is_root] = root_angles
+    timings["global"] = time.perf_counter() - t
+    t = time.perf_counter()
     opt = torch.optim.LBFGS([angles, trans], lr=1.0, max_iter=config.iterations,
                             history_size=20, line_search_fn="strong_wolfe")
     opt.step(closure_stage1)
-    # stage 2: phenotypes (and a little pose) with the full rest model each step
+    timings["pose"] = time.perf_counter() - t
+    # stage 2: phenotypes (and a little pose) with the rest model re-evaluated each step
+    t = time.perf_counter()
     if config.shape_iterations > 0:
         def closure_stage2():
             nonlocal terms
             opt.zero_grad()
             phen = torch.sigmoid(phen_logit)
             rest2 = body._rest_model(phen)
-            v = posed_subset(angles, trans, rest2)
-            kp = torch.einsum("kv,bvd->bkd", kw_sub, v)
-            total, terms = energy(kp, v[:, sil_in_subset], angles, phen)
+            kp, v = posed(angles, trans, reduced_rig.rest_frames(rig, rest2["rest_bone_poses"]),
+                          prep.moments(rest2["rest_vertices"]), rest2["rest_vertices"][:, sil_vertices])
+            total, terms = energy(kp, v, angles, phen)
             total = total.sum()
             total.backward()
             return total
@@ -386,19 +439,114 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
         opt = torch.optim.LBFGS([phen_logit, angles, trans], lr=1.0, max_iter=config.shape_iterations,
                                 history_size=10, line_search_fn="strong_wolfe")
         opt.step(closure_stage2)
+    timings["shape"] = time.perf_counter() - t
 
+    t = time.perf_counter()
     with torch.no_grad():
         a = angles.clamp(lower, upper)
         a = torch.where(is_root[None, :, None], angles, a)
         params = BodyParams(torch.sigmoid(phen_logit).detach().clone(), pose_from_angles(a).detach(),
                             trans.detach().clone())
         st = body.forward(params)
-        kp_w = torch.einsum("kv,bvd->bkd", kw, st.vertices_posed)[0]
+        kp_w = torch.einsum("kv,bvd->bkd", prep.keypoint_weights, st.vertices_posed)[0]
         kp_uv, _ = _project(kp_w, cam)
+    timings["final_forward"] = time.perf_counter() - t
     # small toes have no MediaPipe partner: not "unseen", just never observed
     unseen = [COCO23_LABELS[i] for i in range(len(COCO23_LABELS))
               if visibility[i] < SEEN_VISIBILITY and "small_toe" not in COCO23_LABELS[i]]
     seconds = time.perf_counter() - t_start
     logger.info("body fit: %.2f s, losses %s", seconds, {k: round(float(v[0].detach()), 5) for k, v in terms.items()})
     return FitResult(params, cam, st.vertices_posed[0].double().numpy(), kp_w.double().numpy(),
-                     kp_uv.double().numpy(), unseen, {k: float(v[0].detach()) for k, v in terms.items()}, seconds)
+                     kp_uv.double().numpy(), unseen, {k: float(v[0].detach()) for k, v in terms.items()},
+                     seconds, timings)
+
+
+#: (bone base name, keypoint at its head, keypoint at its tip) per limb, parents first.
+LIMB_CHAINS: tuple[tuple[tuple[str, str, str], ...], ...] = (
+    (("upperarm01", "shoulder", "elbow"), ("lowerarm01", "elbow", "wrist")),
+    (("upperleg01", "hip", "knee"), ("lowerleg01", "knee", "ankle")),
+)
+
+
+def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3, 3) taking unit vector a to unit vector b (no twist)."""
+    from scipy.spatial.transform import Rotation
+
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.clip(a @ b, -1.0, 1.0))
+    if s < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        return Rotation.from_rotvec(np.pi * perp / np.linalg.norm(perp)).as_matrix()
+    return Rotation.from_rotvec(axis / s * np.arctan2(s, c)).as_matrix()
+
+
+def _init_limbs(angles: torch.Tensor, fit_labels, frames: torch.Tensor, lower: torch.Tensor,
+                upper: torch.Tensor, prep: "_Prepared", root_rotvec: np.ndarray,
+                world_to_camera_rotation: np.ndarray, keypoints_camera: np.ndarray,
+                visibility: np.ndarray) -> None:
+    """Write limb angles (in place) that point each upper/lower arm and leg of the mean body along
+    MediaPipe's metric direction, assuming the trunk at rest: for each bone down a chain, the
+    swing G = minrot(d_rest, R_acc^T d_target) in world axes, R_acc the product of the root and
+    the bones above; local rotation A^T G A (reduced_rig's G = A R A^T), then anatomical angles,
+    clamped to the joint limits. Bones whose two keypoints are not both seen (>= 0.5) keep theirs.
+    """
+    from scipy.spatial.transform import Rotation
+
+    kp_rest = prep.moments(prep.mean_rest["rest_vertices"])[0][0].sum(1).double().numpy()  # zero pose
+    axes = prep.mean_frames.axes[0].double().numpy()
+    r_root = Rotation.from_rotvec(root_rotvec).as_matrix()
+    cam_to_world = world_to_camera_rotation.T
+    for chain in LIMB_CHAINS:
+        for side in ("left", "right"):
+            r_acc = r_root
+            for base, head, tip in chain:
+                h, t = K[f"{side}_{head}"], K[f"{side}_{tip}"]
+                if min(visibility[h], visibility[t]) < SEEN_VISIBILITY:
+                    break
+                f = fit_labels.index(f"{base}.{'L' if side == 'left' else 'R'}")
+                d_rest = _unit_np(kp_rest[t] - kp_rest[h])
+                d_target = _unit_np(cam_to_world @ (keypoints_camera[t] - keypoints_camera[h]))
+                g = _min_rotation(d_rest, r_acc.T @ d_target)
+                local = Rotation.from_matrix(axes[f].T @ g @ axes[f]).as_rotvec()
+                anat = torch.as_tensor(frames[f].double().numpy() @ local, dtype=torch.float32)
+                angles[0, f] = torch.maximum(torch.minimum(anat, upper[f]), lower[f])
+                # what the clamped angles really do, for the next bone down
+                local_c = frames[f].double().numpy().T @ angles[0, f].double().numpy()
+                r_acc = r_acc @ (axes[f] @ Rotation.from_rotvec(local_c).as_matrix() @ axes[f].T)
+
+
+def _unit_np(x: np.ndarray) -> np.ndarray:
+    return x / max(float(np.linalg.norm(x)), 1e-12)
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """Per-body constants of the fit (built once per process)."""
+
+    rig: reduced_rig.ReducedRig
+    keypoint_weights: torch.Tensor          # (23, V)
+    keypoint_support: torch.Tensor          # (S,) vertices the regressor reads
+    keypoint_skin: torch.Tensor             # (23, F, S)
+    mean_rest: dict
+    mean_frames: reduced_rig.RestFrames
+
+    def moments(self, vertices_rest: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return reduced_rig.keypoint_moments(self.keypoint_skin, vertices_rest[:, self.keypoint_support])
+
+
+@functools.lru_cache(maxsize=2)
+def _prepared_for(body_id: int, body: AnnyBody) -> _Prepared:
+    rig = reduced_rig.reduce_rig(body, FIT_BONES)
+    kw = keypoint_weights(body)
+    support = torch.nonzero(kw.abs().sum(0) > 0).squeeze(1)
+    skin_kp = reduced_rig.keypoint_skin_weights(kw[:, support], rig.weights[support])
+    with torch.no_grad():
+        rest = body._rest_model(torch.full((1, 6), 0.5))
+    rest = {k: v.detach() for k, v in rest.items()}
+    return _Prepared(rig, kw, support, skin_kp, rest, reduced_rig.rest_frames(rig, rest["rest_bone_poses"]))
+
+
+def _prepared(body: AnnyBody) -> _Prepared:
+    return _prepared_for(id(body), body)

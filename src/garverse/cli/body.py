@@ -40,7 +40,8 @@ def run(args) -> int:
     report = run_body_stage(args.photo, args.out, cfg, args.person_mask, args.garment_mask)
     t = report["timings_s"]
     print(f"{args.out}: {report['num_people']} person(s), fitted #{args.person}; "
-          f"garments {report['garment_layout']}; unseen: {', '.join(report['unseen_keypoints']) or 'none'}")
+          f"garments {report['garment_layout']} (unseen: {', '.join(report['unseen_garments']) or 'none'}); "
+          f"unseen keypoints: {', '.join(report['unseen_keypoints']) or 'none'}")
     print("timings (s): " + json.dumps({k: round(v, 3) for k, v in t.items()}))
     return 0
 

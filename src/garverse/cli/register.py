@@ -22,7 +22,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="NPZ of (K, 3) point arrays, one per template boundary loop: points along each target "
                         "boundary curve (or, with --boundary-kind band, target surface points near it); "
                         "matched to the template's loops by centroid")
-    p.add_argument("--boundary-kind", choices=("curve", "band"), default="curve")
+    p.add_argument("--boundary-kind", choices=("curve", "band"), default="curve",
+                   help="curve: points along each boundary; band: target surface points inside a boundary "
+                        "cylinder (the boundary is extracted as the crease where the garment meets the cap)")
+    p.add_argument("--prealign", choices=("similarity", "rigid", "none"), default=None,
+                   help="pre-align the template on its fitted boundary strips before NICP (default: the "
+                        "category preset's, similarity)")
     p.add_argument("--category", default="skirt", help="garment category, picks the registration schedule")
     p.add_argument("--out", required=True, type=Path, help="output directory (replaced as a whole)")
     p.set_defaults(run=run)
@@ -36,7 +41,11 @@ def run(args: argparse.Namespace) -> int:
     from garverse.register import (RegistrationInputError, boundaries_from_topology, check_mesh,
                                    match_boundary_targets, register_garment, registration_config)
 
+    import dataclasses
+
     config = registration_config(args.category)
+    if args.prealign is not None:
+        config = dataclasses.replace(config, prealign=args.prealign)
     template = read_mesh(args.template)
     target = read_mesh(args.target)
     check_mesh(template, "template")
@@ -62,6 +71,10 @@ def run(args: argparse.Namespace) -> int:
         "mean_distance_to_target_m": result.nicp.mean_distance,
         "nicp_iterations_per_stage": list(result.nicp.iterations_per_stage),
         "boundary_fit_chamfer_m2": {f.name: f.final_chamfer for f in result.strips},
+        "band_rim_crease_fraction": {f.name: f.crease_fraction for f in result.strips if f.crease_fraction is not None},
+        "prealignment": None if result.prealignment is None else {
+            "rotation": result.prealignment.rotation.tolist(), "translation_m": result.prealignment.translation.tolist(),
+            "scale": result.prealignment.scale, "rotation_angle_deg": result.prealignment.rotation_angle_deg},
         "seconds": result.seconds,
     }
     manifest = new_manifest("register", config, inputs={"template": str(args.template), "target": str(args.target),

@@ -13,6 +13,7 @@ marching cubes produces), and optionally drop regions (thin parts the network mi
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -121,6 +122,10 @@ class ProtocolResult:
     seconds: dict = field(default_factory=dict)
     registered: TriMesh | None = None
     target: TriMesh | None = None
+    rim_error_median_mm: float | None = None
+    """Band targets: median distance of the extracted rim points to the true boundary curves."""
+    crease_fraction: float | None = None
+    """Band targets: fraction of rim cross-sections with a crease (the rest fell back to the axis)."""
 
     def as_dict(self) -> dict:
         return {"before": self.before, "after": self.after,
@@ -128,22 +133,35 @@ class ProtocolResult:
                 "boundary_error_median_mm": self.boundary_error_median_mm,
                 "boundary_error_p90_mm": self.boundary_error_p90_mm,
                 "boundary_error_before_median_mm": self.boundary_error_before_median_mm,
+                "rim_error_median_mm": self.rim_error_median_mm, "crease_fraction": self.crease_fraction,
                 "seconds": self.seconds}
 
 
 def run_protocol(coarse: GarmentTemplate, gt: TriMesh, spec: TargetSpec = NOISE_FREE,
-                 config: RegistrationConfig = RegistrationConfig(), boundary_kind: str = "curve",
+                 config: RegistrationConfig = RegistrationConfig(),
+                 boundary_kind: Literal["curve", "band"] = "curve",
+                 band_axis: Literal["known", "estimated"] = "known",
                  cylinder_radius_m: float = 0.015, num_samples: int = 50_000, seed: int = 0) -> ProtocolResult:
     """Register ``coarse`` (template topology, coarse shape) onto an implicit-like target made from
-    ``gt`` (same topology as ``coarse``, so its loops give the true boundary curves)."""
+    ``gt`` (same topology as ``coarse``, so its loops give the true boundary curves).
+
+    ``boundary_kind="curve"``: the true boundary curves are the targets. ``"band"``: the target
+    surface inside tubes of ``cylinder_radius_m`` around them, with the tube's centre line given
+    (``band_axis="known"``, as a predicted boundary cylinder would be) or not (``"estimated"``)."""
     target = implicit_like_target(gt, spec, seed)
     curves = {b.name: gt.vertices[b.vertex_indices] for b in coarse.boundaries}
     if boundary_kind == "curve":
         targets = {n: BoundaryTarget(n, c, "curve") for n, c in curves.items()}
     else:
-        targets = {n: BoundaryTarget(n, crop_to_cylinder(target, c, cylinder_radius_m, seed=seed), "band")
-                   for n, c in curves.items()}
+        targets = {n: BoundaryTarget(n, crop_to_cylinder(target, c, cylinder_radius_m, seed=seed), "band",
+                                     c if band_axis == "known" else None) for n, c in curves.items()}
     res = register_garment(coarse, target, targets, config)
+    rim_err, crease = None, None
+    rims = [f for f in res.strips if f.rim_curve is not None]
+    if rims:
+        rim_err = 1000 * float(np.median(np.concatenate([
+            cKDTree(resample_polyline(curves[f.name], 0.0005)).query(f.rim_curve, k=1)[0] for f in rims])))
+        crease = float(np.mean([f.crease_fraction for f in rims]))
     m0 = surface_metrics(coarse.mesh, gt, num_samples, seed)
     m1 = surface_metrics(res.mesh, gt, num_samples, seed)
     e1 = boundary_vertex_errors(res.mesh, coarse, gt, curves) * 1000
@@ -154,7 +172,26 @@ def run_protocol(coarse: GarmentTemplate, gt: TriMesh, spec: TargetSpec = NOISE_
                 "fscore_5mm": m.fscore[5.0], "fscore_10mm": m.fscore[10.0]}
 
     return ProtocolResult(pick(m0), pick(m1), float(np.median(e1)), float(np.percentile(e1, 90)),
-                          float(np.median(e0)), res.seconds, res.mesh, target)
+                          float(np.median(e0)), res.seconds, res.mesh, target, rim_err, crease)
+
+
+def thin_part_drop_regions(gt: TriMesh, template: GarmentTemplate, num_regions: int = 2, radius_m: float = 0.03,
+                           min_boundary_distance_m: float = 0.06, seed: int = 0
+                           ) -> tuple[tuple[tuple[float, float, float], float], ...]:
+    """``num_regions`` balls of ``radius_m`` for :attr:`TargetSpec.drop_regions` (parts the implicit
+    stage misses): centred on random ground-truth vertices at least ``min_boundary_distance_m`` from
+    every boundary (so the boundary targets stay intact) and ``2 radius_m`` from each other."""
+    v = gt.vertices
+    bd = np.concatenate([b.vertex_indices for b in template.boundaries])
+    far = np.flatnonzero(cKDTree(v[bd]).query(v, k=1)[0] >= min_boundary_distance_m)
+    rng = np.random.default_rng(seed)
+    centres: list[np.ndarray] = []
+    for i in rng.permutation(far):
+        if all(np.linalg.norm(v[i] - c) >= 2 * radius_m for c in centres):
+            centres.append(v[i])
+        if len(centres) == num_regions:
+            break
+    return tuple((tuple(float(x) for x in c), float(radius_m)) for c in centres)
 
 
 def deformed_ground_truth(template: GarmentTemplate, amplitude_m: float = 0.02, wavelength_m: float = 0.15,

@@ -131,6 +131,7 @@ def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageCo
     body = get_body()
     fit = fit_body(body, uv, vis, xyz, person_mask.astype(np.float32), image.size, config.fit)
     timings["body_fit"] = time.perf_counter() - t
+    timings.update({f"body_fit.{k}": v for k, v in fit.timings_s.items()})
 
     t = time.perf_counter()
     _, torso_m, legs_m = body_part_masks(fit, body.faces, body.skin_weights.numpy(), body.bone_labels, image.size)
@@ -158,18 +159,25 @@ def render_overlay(res: BodyStageResult, body_outline: np.ndarray) -> np.ndarray
     keypoints."""
     import cv2
 
-    img = res.image.rgb.astype(np.float64).copy()
-    tints = {"upper_visible": (255, 80, 40), "lower_visible": (40, 120, 255), "full_visible": (200, 60, 220)}
+    # the photo is desaturated and dimmed so that the tints read on any garment colour (an orange
+    # tint on the astronaut's orange suit was invisible); visible masks are filled, amodal ones
+    # outlined, both in colours no photo region keeps after desaturation
+    rgb = res.image.rgb.astype(np.float64)
+    img = 0.35 * rgb + 0.65 * rgb.mean(axis=2, keepdims=True)
+    img *= 0.8
+    tints = {"upper": (255, 40, 160), "lower": (40, 200, 255), "full": (170, 255, 40)}
     for name, colour in tints.items():
-        m = getattr(res.masks, name)
-        img[m] = 0.55 * img[m] + 0.45 * np.asarray(colour)
-    for name, colour in (("upper_amodal", (255, 80, 40)), ("lower_amodal", (40, 120, 255)),
-                         ("full_amodal", (200, 60, 220))):
-        m = getattr(res.masks, name).astype(np.uint8)
+        m = getattr(res.masks, f"{name}_visible")
+        img[m] = 0.4 * img[m] + 0.6 * np.asarray(colour)
+    img = np.ascontiguousarray(img.astype(np.uint8))
+    for name, colour in tints.items():
+        m = getattr(res.masks, f"{name}_amodal").astype(np.uint8)
         cs, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        img = np.ascontiguousarray(img.astype(np.uint8))
         cv2.drawContours(img, cs, -1, colour, 1, lineType=cv2.LINE_AA)
-        img = img.astype(np.float64)
+    legend = [f"{n}: {'unseen' if n in res.masks.unseen else ('found' if getattr(res.masks, n + '_visible').any() else 'none')}"
+              for n in ("upper", "lower")] + [f"layout {res.masks.layout}"]
+    for i, line in enumerate(legend):
+        cv2.putText(img, line, (6, 16 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     img = np.ascontiguousarray(img.astype(np.uint8))
     cs, _ = cv2.findContours(body_outline.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     cv2.drawContours(img, cs, -1, (255, 255, 0), 2, lineType=cv2.LINE_AA)
@@ -218,6 +226,7 @@ def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
         "person": config.person,
         "unseen_keypoints": res.fit.unseen_keypoints,
         "garment_layout": res.masks.layout, "garment_mask_source": res.masks.source,
+        "unseen_garments": list(res.masks.unseen),
         "fit_energies": res.fit.losses,
         "keypoints_uv_fitted_original_px": img.processed_to_original_uv(res.fit.keypoints_uv).tolist(),
     }

@@ -5,7 +5,9 @@ Method: GrabCut (Rother, Kolmogorov & Blake, SIGGRAPH 2004; OpenCV's implementat
 garment on the person's crop, with its trimap seeded from body regions instead of a user box:
 
 * sure garment: the core of its body region (upper: the shoulder-hip quadrilateral shrunk to 60 %
-  towards its centre; lower: the two thigh segments hip->knee, as thick strokes);
+  towards its centre; lower: the two thigh segments hip->knee, as thick strokes, or, where a knee
+  is hidden, 0.6 torso lengths below the hip along the shoulder->hip direction); a garment whose
+  core is out of view (no hips: a waist-up photo) is reported in ``GarmentMasks.unseen``;
 * sure not-garment: outside the (dilated) person mask, the face (disc around nose/ears), the hands
   (discs at the wrists) and the *other* garment's core;
 * probably garment: the rest of the person inside the garment's plausible rows (upper: shoulders to
@@ -48,6 +50,9 @@ class GarmentMasks:
     full_amodal: np.ndarray
     layout: str
     source: str  # "auto" or "user"
+    unseen: tuple[str, ...] = ()
+    """Garments ("upper", "lower") whose body region is not in view (e.g. "lower" on a waist-up
+    photo): their masks are empty because they are unseen, not because they are absent."""
 
     def label_image(self) -> np.ndarray:
         """(H, W) uint8 visible labels (:data:`LABELS`)."""
@@ -84,7 +89,8 @@ def garment_masks(rgb: np.ndarray, person_mask: np.ndarray, keypoints_uv: np.nda
     pm = person_mask.astype(bool)
     empty = np.zeros_like(pm)
     if not pm.any():
-        return GarmentMasks(empty, empty, empty, empty, empty, empty, "upper+lower", "auto")
+        return GarmentMasks(empty, empty, empty, empty, empty, empty, "upper+lower", "auto",
+                            ("upper", "lower"))
     ys, xs = np.nonzero(pm)
     pad = 10
     x0, y0 = max(0, xs.min() - pad), max(0, ys.min() - pad)
@@ -116,8 +122,15 @@ def garment_masks(rgb: np.ndarray, person_mask: np.ndarray, keypoints_uv: np.nda
     for side in ("left", "right"):
         if _seen(vis, f"{side}_hip", f"{side}_knee"):
             a, b = pt(f"{side}_hip"), pt(f"{side}_knee")
-            a2 = a + 0.2 * (b - a)
-            cv2.line(cores["lower"], tuple(np.round(a2).astype(int)), tuple(np.round(b).astype(int)), 1, stroke)
+        elif _seen(vis, f"{side}_hip", f"{side}_shoulder"):
+            # knee hidden (a long wide skirt or trousers hide it from the landmarker): the thigh
+            # continues the shoulder->hip direction for ~0.6 torso lengths (adult thigh ~ 0.8 torso)
+            a = pt(f"{side}_hip")
+            b = a + 0.6 * (a - pt(f"{side}_shoulder"))
+        else:
+            continue
+        a2 = a + 0.2 * (b - a)
+        cv2.line(cores["lower"], tuple(np.round(a2).astype(int)), tuple(np.round(b).astype(int)), 1, stroke)
     for k in cores:
         cores[k] &= pm_c
     not_garment = np.zeros((ch, cw), np.uint8)
@@ -181,10 +194,11 @@ def garment_masks(rgb: np.ndarray, person_mask: np.ndarray, keypoints_uv: np.nda
         return vis_mask | (body_part & band)
 
     upper_a, lower_a = amodal(upper, torso_mask_body), amodal(lower, legs_mask_body)
+    unseen = tuple(k for k in ("upper", "lower") if not cores[k].any())
     if layout == "full":
         full, full_a = upper | lower, upper_a | lower_a
-        return GarmentMasks(empty, empty, empty, empty, full, full_a, layout, "auto")
-    return GarmentMasks(upper, upper_a, lower, lower_a, empty, empty, layout, "auto")
+        return GarmentMasks(empty, empty, empty, empty, full, full_a, layout, "auto", unseen)
+    return GarmentMasks(upper, upper_a, lower, lower_a, empty, empty, layout, "auto", unseen)
 
 
 def masks_from_labels(labels: np.ndarray) -> GarmentMasks:

@@ -1,6 +1,8 @@
 """Registration stage (paper §4.4): boundary strip fitting and non-rigid ICP (docs/registration.md)."""
 
-from garverse.register.boundary import BoundaryTarget, StripFit, crop_to_cylinder, fit_strip
+from garverse.register.align import Similarity, similarity_from_correspondences
+from garverse.register.boundary import (BoundaryTarget, StripFit, crop_to_cylinder, estimate_band_axis, fit_strip,
+                                        rim_curve_from_band)
 from garverse.register.config import (
     REGISTRATION_PRESETS,
     BoundaryFitConfig,
@@ -21,7 +23,8 @@ from garverse.register.pipeline import (
 
 __all__ = [
     "REGISTRATION_PRESETS", "BoundaryFitConfig", "BoundaryTarget", "NicpConfig", "NicpResult", "NicpStage",
-    "RegistrationConfig", "RegistrationInputError", "RegistrationResult", "StripFit", "boundaries_from_topology",
-    "check_mesh", "crop_to_cylinder", "fit_strip", "match_boundary_targets", "nicp", "register_garment",
-    "registration_config",
+    "RegistrationConfig", "RegistrationInputError", "RegistrationResult", "Similarity", "StripFit",
+    "boundaries_from_topology", "check_mesh", "crop_to_cylinder", "estimate_band_axis", "fit_strip",
+    "match_boundary_targets", "nicp", "register_garment", "registration_config", "rim_curve_from_band",
+    "similarity_from_correspondences",
 ]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Literal
 
 from garverse.core.categories import CATEGORIES, Category, validate_category
 
@@ -33,7 +34,11 @@ class BoundaryFitConfig:
     samples_per_edge: int = 3
     """Chamfer samples per loop edge for curve targets (includes the edge's first vertex)."""
     num_surface_samples: int = 2000
-    """Chamfer samples on the strip for band targets."""
+    """Chamfer samples on the strip for band targets in ``"surface"`` mode."""
+    band_mode: Literal["rim", "surface"] = "rim"
+    """Band targets: ``"rim"`` extracts the boundary curve (the crease where the garment meets the
+    cap of the closed target, :func:`garverse.register.boundary.rim_curve_from_band`) and fits the
+    loop to it; ``"surface"`` fits the strip surface to the whole band (pulled into the cap)."""
     seed: int = 0
 
 
@@ -91,6 +96,10 @@ class RegistrationConfig:
     nicp: NicpConfig = field(default_factory=NicpConfig)
     max_scale_ratio: float = 3.0
     """Template and target bounding-box diagonals may differ by at most this factor (both metres)."""
+    prealign: Literal["similarity", "rigid", "none"] = "similarity"
+    """Before NICP, move the whole template by the least-squares similarity (or rigid motion) that
+    maps its boundary-strip vertices onto their fitted positions (the authors' code does this), then
+    refit the strips from there. Skipped when the landmarks are collinear or fewer than 3."""
 
 
 _BASE = RegistrationConfig()

@@ -1,4 +1,5 @@
-"""Garment registration (paper §4.4): fit the boundary strips, then NICP with the fitted strips as
+"""Garment registration (paper §4.4): fit the boundary strips, pre-align the template by a
+similarity on them (as the authors' code does), refit, then NICP with the fitted strips as
 landmarks. Input checks raise :class:`RegistrationInputError` (a ``ValueError``) with one clear line.
 """
 
@@ -15,8 +16,10 @@ from garverse.core.garment import BoundaryLoop, GarmentTemplate
 from garverse.core.mesh import TriMesh
 from garverse.geometry.normals import face_areas
 from garverse.geometry.topology import boundary_loops, edge_face_counts, k_ring
-from garverse.register.boundary import BoundaryTarget, StripFit, fit_strip
-from garverse.register.config import RegistrationConfig
+from garverse.register.align import Similarity, refine_similarity_icp, similarity_from_correspondences
+from garverse.geometry.sampling import resample_polyline
+from garverse.register.boundary import BoundaryTarget, StripFit, fit_strip, rim_curve_from_band
+from garverse.register.config import BoundaryFitConfig, RegistrationConfig
 from garverse.register.nicp import NicpResult, _normaliser, nicp
 
 log = logging.getLogger(__name__)
@@ -29,12 +32,14 @@ class RegistrationInputError(ValueError):
 @dataclass(frozen=True)
 class RegistrationResult:
     """The registered garment: ``mesh`` has the template's faces exactly and vertices in the input
-    frame; ``strips`` the fitted boundary strips (input frame); ``seconds`` wall time per step."""
+    frame; ``strips`` the fitted boundary strips (input frame); ``seconds`` wall time per step;
+    ``prealignment`` the similarity applied to the template before NICP (``None`` if off/skipped)."""
 
     mesh: TriMesh
     strips: tuple[StripFit, ...]
     nicp: NicpResult
     seconds: dict[str, float]
+    prealignment: Similarity | None = None
 
 
 def check_mesh(mesh: TriMesh, what: str) -> None:
@@ -114,19 +119,80 @@ def register_garment(template: GarmentTemplate | TriMesh, target: TriMesh,
             raise RegistrationInputError(f"boundary {b.name!r} has invalid vertex indices")
 
     t0 = time.perf_counter()
-    c, s = _normaliser(mesh.vertices)
-    v_n = (mesh.vertices - c) / s
-    strips = []
+    targets, rims = _resolve_band_targets(boundary_targets, loops, config.boundary)
+    strips = _fit_strips(mesh.vertices, mesh.faces, loops, targets, rims, config.boundary)
+    start_mesh, sim = mesh, None
+    t1 = time.perf_counter()
+    if config.prealign != "none":
+        lm, lp = _landmarks(strips)
+        scaled = config.prealign == "similarity"
+        try:
+            sim = similarity_from_correspondences(mesh.vertices[lm], lp, with_scale=scaled)
+            # the strip fit started from the unaligned template, whose regularisers bias it: refine on
+            # the loops against their own target curves (~1 mm spacing of the loops' scale)
+            spacing = 0.5 * float(np.median([np.linalg.norm(np.diff(mesh.vertices[b.vertex_indices], axis=0),
+                                                             axis=1).mean() for b in loops]))
+            sim = refine_similarity_icp([mesh.vertices[b.vertex_indices] for b in loops],
+                                        [_densified(targets[b.name].points, spacing * sim.scale)
+                                         for b in loops], sim, with_scale=scaled)
+        except ValueError as exc:
+            log.info("pre-alignment skipped: %s", exc)
+            sim = None
+        if sim is not None:
+            log.info("pre-alignment: rotation %.2f deg, scale %.4f, translation %s", sim.rotation_angle_deg,
+                     sim.scale, np.round(sim.translation, 4))
+            start_mesh = mesh.with_vertices(sim.apply(mesh.vertices))
+            strips = _fit_strips(start_mesh.vertices, mesh.faces, loops, targets, rims, config.boundary)
+    t2 = time.perf_counter()
+    lm, lp = _landmarks(strips)
+    res = nicp(start_mesh, target, lm, lp, config.nicp)
+    t3 = time.perf_counter()
+    log.info("registered %d vertices: boundary fit %.2f s, pre-align + refit %.2f s, nicp %.2f s",
+             mesh.num_vertices, t1 - t0, t2 - t1, t3 - t2)
+    return RegistrationResult(mesh.with_vertices(res.vertices), tuple(strips), res,
+                              {"boundary_fit": t1 - t0, "prealign": t2 - t1, "nicp": t3 - t2}, sim)
+
+
+def _resolve_band_targets(boundary_targets: Mapping[str, BoundaryTarget], loops: Sequence[BoundaryLoop],
+                          config: BoundaryFitConfig) -> tuple[dict[str, BoundaryTarget], dict]:
+    """Band targets in ``"rim"`` mode -> curve targets on the extracted rim (once, not per fit)."""
+    out, rims = {}, {}
     for b in loops:
         tg = boundary_targets[b.name]
-        fit = fit_strip(v_n, mesh.faces, b, BoundaryTarget(tg.name, (tg.points - c) / s, tg.kind), config.boundary)
-        strips.append(StripFit(fit.name, fit.vertex_indices, fit.positions * s + c, fit.final_chamfer * s * s))
-    t1 = time.perf_counter()
+        if tg.kind == "band" and config.band_mode == "rim":
+            try:
+                rim, crease = rim_curve_from_band(tg.points, tg.axis)
+            except ValueError as exc:
+                raise RegistrationInputError(f"boundary {b.name!r}: {exc}") from exc
+            rims[b.name] = (rim, crease)
+            tg = BoundaryTarget(tg.name, rim, "curve")
+        out[b.name] = tg
+    return out, rims
+
+
+def _fit_strips(vertices: np.ndarray, faces: np.ndarray, loops: Sequence[BoundaryLoop],
+                targets: Mapping[str, BoundaryTarget], rims: dict, config: BoundaryFitConfig) -> list[StripFit]:
+    """Fit every strip in the normalised frame of ``vertices``; results in the input frame."""
+    c, s = _normaliser(vertices)
+    v_n = (vertices - c) / s
+    strips = []
+    for b in loops:
+        fit = fit_strip(v_n, faces, b, targets[b.name].transformed(lambda p: (p - c) / s), config)
+        rim, crease = rims.get(b.name, (None, None))
+        strips.append(StripFit(fit.name, fit.vertex_indices, fit.positions * s + c, fit.final_chamfer * s * s,
+                               rim, crease))
+    return strips
+
+
+def _densified(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Resample a target curve every ``spacing`` if its points look ordered along a closed loop (no
+    gap between consecutive points over 5x the median); unordered point sets are used as they are."""
+    gaps = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
+    return resample_polyline(points, spacing) if gaps.max() <= 5 * np.median(gaps) else points
+
+
+def _landmarks(strips: Sequence[StripFit]) -> tuple[np.ndarray, np.ndarray]:
     lm = np.concatenate([f.vertex_indices for f in strips])
     lp = np.concatenate([f.positions for f in strips])
     lm, first = np.unique(lm, return_index=True)  # strips of two loops could overlap on tiny meshes
-    res = nicp(mesh, target, lm, lp[first], config.nicp)
-    t2 = time.perf_counter()
-    log.info("registered %d vertices: boundary fit %.2f s, nicp %.2f s", mesh.num_vertices, t1 - t0, t2 - t1)
-    return RegistrationResult(mesh.with_vertices(res.vertices), tuple(strips), res,
-                              {"boundary_fit": t1 - t0, "nicp": t2 - t1})
+    return lm, lp[first]

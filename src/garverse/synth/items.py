@@ -240,6 +240,9 @@ def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -
     lam = rng.dirichlet(np.ones(k))
     styles = np.stack([_load_style(root, category, i) for i in style_ids])
     m_c = compose.interpolate_styles(styles, lam)
+    # The style vector of M_C: the same convex combination of its sources' style vectors.
+    space = style_space(category)
+    style_vec = sum(w * space.from_dict(read_record(root, "style", category, i)["style"]) for w, i in zip(lam, style_ids))
 
     det = int(rng.integers(config.count("detail")))
     ddir = item_dir(root, "detail", category, det)
@@ -295,6 +298,7 @@ def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -
             "database": "fine", "category": category, "index": index, "seed_entropy": ss.entropy,
             "spawn_key": list(ss.spawn_key),
             "sources": {"style": style_ids, "style_weights": lam.tolist(), "detail": det, "deformation": dfm},
+            "style": space.as_dict(style_vec),
             "pose_kind": pose_kind, "phenotypes": phenotypes.tolist(),
             "files": {"garment_posed": "garment_posed.ply", "garment_coarse_tpose": "garment_coarse_tpose.ply",
                       "garment_fine_tpose": "garment_fine_tpose.ply", "body_posed": "body_posed.ply",
