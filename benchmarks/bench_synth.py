@@ -54,26 +54,24 @@ def main() -> None:
     ap.add_argument("--preset", default="default", choices=sorted(PRESETS))
     args = ap.parse_args()
     repeats = max(1, args.repeats)
-    config = dataclasses.replace(PRESETS[args.preset], categories=tuple(args.categories), workers=1,
-                                 num_fine=max(PRESETS[args.preset].num_fine, repeats * 4))
+    preset = PRESETS[args.preset]
+    # The style database only needs as many items as are timed (detail / deformation / fine items
+    # draw their sources from it); the throughput below uses the preset's real database ratios.
+    config = dataclasses.replace(preset, categories=tuple(args.categories), workers=1,
+                                 num_fine=max(preset.num_fine, repeats), style_per_fine=0.0, min_style=repeats)
     ctx = mp.get_context("spawn")
     rows = []
     with tempfile.TemporaryDirectory() as tmp, cf.ProcessPoolExecutor(1, mp_context=ctx, max_tasks_per_child=1) as pool:
         for cat in args.categories:
             per_db = {}
             for db in DATABASES:
-                n = min(repeats, config.count(db)) if db == "style" else repeats
-                # Later databases read earlier ones: make sure enough style items exist.
-                results = [pool.submit(_measure, db, config, cat, i, tmp).result() for i in range(n)]
-                if db == "style":
-                    for i in range(n, config.count("style")):  # the rest, untimed
-                        pool.submit(_measure, db, config, cat, i, tmp).result()
+                results = [pool.submit(_measure, db, config, cat, i, tmp).result() for i in range(repeats)]
                 walls = [w for w, _ in results]
                 per_db[db] = statistics.median(walls)
                 rows.append((cat, db, statistics.median(walls), max(m for _, m in results), len(walls)))
                 print(f"{cat:6s} {db:12s} median {per_db[db]:7.2f} s  peak RSS {rows[-1][3]:7.0f} MB  (n={len(walls)})",
                       flush=True)
-            cost = per_db["fine"] + sum(per_db[db] * (config.count(db) / config.count("fine"))
+            cost = per_db["fine"] + sum(per_db[db] * (preset.count(db) / preset.count("fine"))
                                         for db in ("style", "detail", "deformation"))
             print(f"{cat:6s} cost per fine sample {cost:.1f} s -> {2 * 3600 / cost:.0f} fine samples/hour "
                   f"with 2 workers", flush=True)

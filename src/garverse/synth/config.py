@@ -14,20 +14,20 @@ DATABASES = ("style", "detail", "deformation", "fine")
 class SynthConfig:
     """One synthesis run. Counts are per category.
 
-    The three basic databases are smaller than the fine dataset, as in the paper (e.g. dress:
-    863 style / 86 detail / 622 deformation garments feeding 5,000 fine samples); by default their
-    sizes follow from ``num_fine`` through the ``*_per_fine`` ratios.
+    The three basic databases are smaller than the fine dataset, as in the paper (dress: 863 style
+    / 86 detail / 622 deformation garments feeding 5,000 fine samples, i.e. ratios 0.17 / 0.017 /
+    0.12); by default their sizes follow from ``num_fine`` through the same ``*_per_fine`` ratios.
     """
 
     categories: tuple[str, ...] = CATEGORIES
     """Garment categories to synthesise."""
     num_fine: int = 20
     """Fine garments (with renders) per category."""
-    style_per_fine: float = 0.3
+    style_per_fine: float = 0.17
     """Garment Style database size as a fraction of ``num_fine`` (at least ``min_style``)."""
-    detail_per_fine: float = 0.15
+    detail_per_fine: float = 0.02
     """Local Detail database size as a fraction of ``num_fine`` (at least 1)."""
-    deformation_per_fine: float = 0.3
+    deformation_per_fine: float = 0.12
     """Garment Deformation database size as a fraction of ``num_fine`` (at least 1)."""
     min_style: int = 3
     """Smallest style database (interpolation needs several garments)."""
