@@ -76,7 +76,7 @@ CATEGORY_PART = {"top": "upper", "coat": "upper", "skirt": "lower", "pant": "low
 
 def mpjpe_mm(pred: np.ndarray, true: np.ndarray, root: list[int]) -> tuple[float, float]:
     """(MPJPE, PA-MPJPE) in mm of (N, 3) metre joints; MPJPE root-aligned on the mean of ``root``."""
-    from garverse.body.joint_errors import mpjpe, pa_mpjpe
+    from garverse.evaluate.joints import mpjpe, pa_mpjpe
 
     return 1000 * mpjpe(pred, true, root), 1000 * pa_mpjpe(pred, true)
 

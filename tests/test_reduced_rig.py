@@ -8,7 +8,7 @@ import torch
 
 from garverse.body import reduced_rig as rr
 from garverse.body.fit import FIT_BONES
-from garverse.body.joint_errors import mpjpe, pa_mpjpe, similarity_align
+from garverse.evaluate.joints import mpjpe, pa_mpjpe, similarity_align
 from garverse.body.keypoints import keypoint_weights
 
 from conftest import ATOL_F32, ATOL_F64

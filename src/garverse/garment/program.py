@@ -260,22 +260,12 @@ def enforce_clearance(vertices: np.ndarray, faces: np.ndarray, body_vertices: np
                       smooth: float = 0.3, pinned: np.ndarray | None = None) -> np.ndarray:
     """Alternate 'push every vertex closer than ``clearance`` (or inside) out along the closest body
     face normal' with one step of Laplacian smoothing, ending with a push. Returns new positions."""
-    import igl
+    from garverse.geometry.collision import push_out_of_body
 
-    from garverse.geometry.collision import winding_numbers
-
-    bv = np.ascontiguousarray(body_vertices, dtype=np.float64)
-    bf = np.ascontiguousarray(body_faces, dtype=np.int64)
-    fn = np.cross(bv[bf[:, 1]] - bv[bf[:, 0]], bv[bf[:, 2]] - bv[bf[:, 0]])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-20)
     lap = uniform_laplacian(faces, len(vertices))
     x = np.array(vertices, dtype=np.float64)
     for k in range(rounds + 1):
-        d2, fi, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(x), bv, bf)
-        inside = winding_numbers(x, bv, bf) > 0.5
-        dist = np.sqrt(d2)
-        bad = inside | (dist < clearance)
-        x[bad] = closest[bad] + clearance * fn[np.asarray(fi, dtype=np.int64)[bad]]
+        x = push_out_of_body(x, body_vertices, body_faces, clearance, max_rounds=1, clearance=clearance)
         if k == rounds:
             break
         step = -(lap @ x)

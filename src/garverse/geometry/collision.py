@@ -34,20 +34,35 @@ def count_inside(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) ->
     return int(inside_mask(points, vertices, faces).sum())
 
 
+def _closest_on_body(points: np.ndarray, v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(distance (N,), closest point (N, 3), outward unit normal of the closest face (N, 3))."""
+    import igl
+
+    d2, face_idx, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(points, dtype=np.float64), v, f)
+    face_idx = np.asarray(face_idx, dtype=np.int64)
+    tri = v[f[face_idx]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+    return np.sqrt(np.asarray(d2)), np.asarray(closest), n
+
+
 def push_out_of_body(
     points: np.ndarray,
     body_vertices: np.ndarray,
     body_faces: np.ndarray,
     margin: float,
     max_rounds: int = 3,
+    clearance: float | None = None,
 ) -> np.ndarray:
     """Move points that are inside the body onto its surface plus ``margin`` along the surface normal.
 
     For each inside point p (winding number > 0.5) with closest body point c on face f, the result is
     ``c + margin · n_f`` where n_f is the outward unit normal of f (faces counter-clockwise seen from
     outside). Points outside are returned unchanged, even when closer than ``margin``: the simulator's
-    contact radius already keeps those off the skin. A push-out can land inside another part of the
-    body (a crotch, an armpit), so the test is repeated up to ``max_rounds`` times.
+    contact radius already keeps those off the skin — unless ``clearance`` is given, in which case
+    outside points closer than ``clearance`` are moved the same way (used by the garment programs,
+    which must keep their ease from the skin). A push-out can land inside another part of the body
+    (a crotch, an armpit), so the test is repeated up to ``max_rounds`` times.
 
     Args:
         points: (N, 3) float, world metres.
@@ -57,20 +72,23 @@ def push_out_of_body(
     Returns:
         (N, 3) float64 copy of ``points`` with inside points pushed out.
     """
-    import igl
-
     out = np.array(points, dtype=np.float64, copy=True)
     v = np.ascontiguousarray(body_vertices, dtype=np.float64)
     f = np.ascontiguousarray(body_faces, dtype=np.int64)
     if len(out) == 0:
         return out
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-20)
     for _ in range(max_rounds):
-        inside = np.flatnonzero(inside_mask(out, v, f))
-        if len(inside) == 0:
+        bad = inside_mask(out, v, f)
+        if clearance is not None:
+            dist, closest, normal = _closest_on_body(out, v, f)
+            bad |= dist < clearance
+            idx = np.flatnonzero(bad)
+            closest, normal = closest[idx], normal[idx]
+        else:
+            idx = np.flatnonzero(bad)
+            if len(idx):
+                _, closest, normal = _closest_on_body(out[idx], v, f)
+        if len(idx) == 0:
             break
-        q = np.ascontiguousarray(out[inside])
-        _, face_idx, closest = igl.point_mesh_squared_distance(q, v, f)
-        out[inside] = closest + margin * fn[np.asarray(face_idx, dtype=np.int64)]
+        out[idx] = closest + margin * normal
     return out

@@ -1,28 +1,17 @@
-"""Body joint errors of a fit against a known body (synthetic evaluation of issue 4).
-
-(These are metrics; they sit beside the body code until ``garverse.evaluate`` takes them.)
-"""
+"""Body joint errors of a fit against a known body: MPJPE and PA-MPJPE (synthetic evaluation of
+the photo-to-body stage)."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from garverse.geometry.alignment import similarity_from_correspondences
+
 
 def similarity_align(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """``source`` (N, 3) moved by the similarity (s, R, t) minimising sum |s R x + t - y|^2.
-
-    Umeyama (1991): with centred X, Y and X^T Y = U S V^T, R = V D U^T, D = diag(1, 1, sign det(V U^T)),
-    s = trace(S D) / |X|^2, t = mean(y) - s R mean(x).
-    """
-    x = np.asarray(source, np.float64)
-    y = np.asarray(target, np.float64)
-    mx, my = x.mean(0), y.mean(0)
-    xc, yc = x - mx, y - my
-    u, sv, vt = np.linalg.svd(xc.T @ yc)
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
-    rot = vt.T @ d @ u.T
-    scale = float((sv * np.diag(d)).sum() / max((xc ** 2).sum(), 1e-300))
-    return scale * xc @ rot.T + my
+    """``source`` (N, 3) moved by the least-squares similarity onto ``target`` (Umeyama 1991,
+    ``garverse.geometry.alignment``)."""
+    return similarity_from_correspondences(source, target).apply(source)
 
 
 def mpjpe(pred: np.ndarray, true: np.ndarray, root: list[int] | None = None) -> float:
