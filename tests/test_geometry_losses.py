@@ -21,7 +21,7 @@ def test_chamfer_matches_cdist_value_and_gradient(rng):
     d = torch.cdist(xr, y) ** 2
     ref = d.min(1).values.mean() + 2 * d.min(0).values.mean()
     ref.backward()
-    assert float(a + 2 * b) == pytest.approx(float(ref), rel=1e-12)
+    assert float((a + 2 * b).detach()) == pytest.approx(float(ref.detach()), rel=1e-12)
     torch.testing.assert_close(x.grad, xr.grad, rtol=1e-10, atol=1e-12)
     a1, _ = chamfer_loss(x0, y, squared=False)
     assert float(a1) == pytest.approx(float(torch.cdist(x0, y).min(1).values.mean()), rel=1e-9)
