@@ -110,19 +110,19 @@ def run_synth(config: SynthConfig, out_dir: str | os.PathLike, progress: Progres
     try:
         for db in DATABASES:
             tasks = [(c, i) for c in config.categories for i in range(config.count(db))]
-            todo = [(c, i) for c, i in tasks if not synth_items.is_done(root, db, c, i)]
+            pending = [(c, i) for c, i in tasks if not synth_items.is_done(root, db, c, i)]
             items = db_manifests[db]["items"]
             for c, i in tasks:
-                if (c, i) not in todo and f"{c}/{i:05d}" not in items:
+                if (c, i) not in pending and f"{c}/{i:05d}" not in items:
                     items[f"{c}/{i:05d}"] = synth_items.read_record(root, db, c, i)
-            logger.info("%s: %d items, %d to do", db, len(tasks), len(todo))
-            done = len(tasks) - len(todo)
+            logger.info("%s: %d items, %d pending", db, len(tasks), len(pending))
+            done = len(tasks) - len(pending)
             if progress:
                 progress(db, done, len(tasks))
             if pool is None:
-                results = (( (c, i), _run_item(db, config, c, i, str(root))) for c, i in todo)
+                results = (((c, i), _run_item(db, config, c, i, str(root))) for c, i in pending)
             else:
-                futures = {pool.submit(_run_item, db, config, c, i, str(root)): (c, i) for c, i in todo}
+                futures = {pool.submit(_run_item, db, config, c, i, str(root)): (c, i) for c, i in pending}
                 results = ((futures[f], f.result()) for f in cf.as_completed(futures))
             for (c, i), record in results:
                 items[f"{c}/{i:05d}"] = record
