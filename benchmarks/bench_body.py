@@ -39,7 +39,6 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-from garverse.body.keypoints import COCO17_LABELS
 from garverse.recon.body_stage import BodyStageConfig, run_body_stage
 from garverse.recon.masks import mask_iou
 

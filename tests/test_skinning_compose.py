@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import torch
 
 from garverse.garment.bodyfit import body_context, mean_body_context
 from garverse.garment.pca import GarmentPCA, fit_pca, reconstruction_error_mm

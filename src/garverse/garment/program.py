@@ -24,7 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from garverse.garment.layout import BACK, FRONT, PanelTopology
+from garverse.garment.layout import FRONT, PanelTopology
 from garverse.garment.layouts import CATEGORY_DIMS, LayoutDims
 from garverse.garment.measure import BodyMeasurements, Limb, section_frame
 from garverse.geometry.topology import uniform_laplacian

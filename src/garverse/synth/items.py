@@ -250,8 +250,9 @@ def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -
 
     dfm = int(rng.integers(config.count("deformation")))
     fdir = item_dir(root, "deformation", category, dfm)
-    body_params = BodyParams.from_dict(json.loads((fdir / "body.json").read_text()))
-    pose_kind = json.loads((fdir / "body.json").read_text())["pose_kind"]
+    body_json = json.loads((fdir / "body.json").read_text())
+    body_params = BodyParams.from_dict(body_json)
+    pose_kind = body_json["pose_kind"]
     phenotypes = body_params.phenotypes[0].double().numpy()
     ctx = body_context(phenotypes)
     from garverse.body.anny_body import get_body
@@ -261,9 +262,12 @@ def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -
     bone_t = state.bone_transforms[0]
     d_rest = read_mesh(fdir / "rest.ply").vertices
     d_posed = read_mesh(fdir / "posed.ply").vertices
-    # D_T's weights: those of its source garment carried to the shaped body (as in the database).
+    # D_T's weights: those its source garment got when the database carried it to the shaped body
+    # (the weights come from the mean-body garment; the clearance pass there moves no weights).
     d_src = read_record(root, "deformation", category, dfm)["source_style"]
-    _, d_weights = transfer_to_body(_load_style(root, category, d_src), faces, ctx, config.skin_smoothing_iterations)
+    mean = mean_body_context()
+    d_weights = transfer_skinning(_load_style(root, category, d_src), faces, mean.vertices_rest, mean.skin_weights,
+                                  config.skin_smoothing_iterations).skin_weights
     offsets = compose.deformation_offsets(d_rest, d_posed, d_weights, bone_t.double().numpy())
     body_posed = state.vertices_posed[0].double().numpy()
     m_d = _pose_garment(m_l, faces, ctx, bone_t, offsets, config.skin_smoothing_iterations)
