@@ -103,7 +103,10 @@ class FitConfig:
     w_keypoints: float = 1.0
     w_bone_directions: float = 0.05
     w_limits: float = 10.0
-    w_pose_prior: float = 0.0005
+    w_pose_prior: float = 0.00005
+    """Weight of the pose prior. 5e-5 (was 5e-4): on 76 held-out synthetic views 2D PCK@0.1 0.837
+    vs 0.832, on COCO 785 0.882 vs 0.824 (a weaker pull to the relaxed stance lets bent knees and
+    raised arms follow the landmarks); limits and the robust kernel keep poses plausible."""
     w_shape_prior: float = 0.05
     w_silhouette: float = 0.3
     w_coverage: float = 0.05
@@ -194,7 +197,8 @@ def _torso_size_px(uv: np.ndarray, vis: np.ndarray) -> float:
 
 def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
              keypoints_camera: np.ndarray, mask: np.ndarray | None,
-             image_size: tuple[int, int], config: FitConfig = FitConfig()) -> FitResult:
+             image_size: tuple[int, int], config: FitConfig = FitConfig(),
+             landmark_offsets: np.ndarray | None = None) -> FitResult:
     """Fit one person.
 
     Args:
@@ -203,6 +207,11 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
         keypoints_camera: (23, 3) metric positions in camera axes (only differences are used).
         mask: (H, W) person mask in [0, 1] (or None to skip the silhouette terms).
         image_size: (W, H) pixels.
+        landmark_offsets: (23, 3) metres, anny's rest frame: where the observed landmarks sit
+            relative to anny's COCO keypoints (``garverse.recon.landmark_calibration``); the
+            observation terms compare the landmarks with the keypoints so shifted (the regressor's
+            vertices moved by o_k at rest, then skinned), the result reports anny's own keypoints.
+            None: the landmarks are anny's keypoints.
     """
     t_start = time.perf_counter()
     width, height = image_size
@@ -218,6 +227,16 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
 
     prep = _prepared(body)
     rig = prep.rig
+    offsets_t = None if landmark_offsets is None else torch.as_tensor(landmark_offsets, dtype=torch.float32)
+    if offsets_t is not None and offsets_t.shape != (len(COCO23_LABELS), 3):
+        raise ValueError(f"landmark_offsets must be ({len(COCO23_LABELS)}, 3), got {tuple(offsets_t.shape)}")
+
+    def observed_moments(vertices_rest: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keypoint moments of the observed landmarks: K LBS(X + o_k) -> m_kf + s_kf o_k."""
+        m, s = prep.moments(vertices_rest)
+        if offsets_t is not None:
+            m = m + s[None, :, :, None] * offsets_t[None, :, None, :]
+        return m, s
     fit_labels = [body.bone_labels[j] for j in rig.bone_indices]  # rig order (parents first)
     fit_idx = list(rig.bone_indices)
     frames = torch.as_tensor(lim.frames[fit_idx], dtype=torch.float32)
@@ -294,7 +313,7 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
         return pose
 
     rest = prep.mean_rest
-    m_mean, s_kp = prep.moments(rest["rest_vertices"])
+    m_mean, s_kp = observed_moments(rest["rest_vertices"])
     with torch.no_grad():
         rot0, tr0 = reduced_rig.bone_transforms(rig, prep.mean_frames, local_from_angles(angles),
                                                 torch.zeros(1, 3))
@@ -430,7 +449,7 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
             phen = torch.sigmoid(phen_logit)
             rest2 = body._rest_model(phen)
             kp, v = posed(angles, trans, reduced_rig.rest_frames(rig, rest2["rest_bone_poses"]),
-                          prep.moments(rest2["rest_vertices"]), rest2["rest_vertices"][:, sil_vertices])
+                          observed_moments(rest2["rest_vertices"]), rest2["rest_vertices"][:, sil_vertices])
             total, terms = energy(kp, v, angles, phen)
             total = total.sum()
             total.backward()

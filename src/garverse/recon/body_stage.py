@@ -21,12 +21,14 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 from pathlib import Path
 
 import numpy as np
 
 from garverse.body.fit import FitConfig, FitResult, fit_body
 from garverse.io.image import DEFAULT_MAX_SIDE_PX, LoadedImage, load_image, read_mask
+from garverse.recon.landmark_calibration import load_landmark_offsets
 from garverse.recon.masks import GarmentMasks, garment_masks, masks_from_labels
 
 logger = logging.getLogger(__name__)
@@ -41,6 +43,13 @@ class BodyStageConfig:
     max_side_px: int = DEFAULT_MAX_SIDE_PX
     """Photos with a longer side are downscaled for processing; outputs map back to the original."""
     fit: FitConfig = field(default_factory=FitConfig)
+    landmark_offsets: Literal["none", "calibrated"] = "none"
+    """"none": take MediaPipe's landmarks for anny's COCO keypoints; "calibrated": fit them where
+    they sit on anny on synthetic renders (the shipped offsets of
+    ``garverse.recon.landmark_calibration``). Not the default: on held-out renders it raises 2D
+    PCK@0.1 0.837 -> 0.855 but leaves PA-MPJPE as it was (58.3 -> 57.7 mm), and on COCO 785 it
+    drops PCK@0.1 0.882 -> 0.647 (COCO's knees and hips are where MediaPipe puts them, not where
+    anny's regressor does)."""
 
 
 @dataclass
@@ -129,7 +138,8 @@ def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageCo
 
     t = time.perf_counter()
     body = get_body()
-    fit = fit_body(body, uv, vis, xyz, person_mask.astype(np.float32), image.size, config.fit)
+    offsets = load_landmark_offsets() if config.landmark_offsets == "calibrated" else None
+    fit = fit_body(body, uv, vis, xyz, person_mask.astype(np.float32), image.size, config.fit, offsets)
     timings["body_fit"] = time.perf_counter() - t
     timings.update({f"body_fit.{k}": v for k, v in fit.timings_s.items()})
 

@@ -23,7 +23,7 @@ from garverse.core.categories import CATEGORIES
 from garverse.core.mesh import TriMesh
 from garverse.garment.bodyfit import BodyContext, body_context, mean_body_context
 from garverse.garment.program import enforce_clearance, run_program
-from garverse.garment.skinning import transfer_skinning
+from garverse.garment.skinning import SkinningTransfer, transfer_skinning
 from garverse.garment.style import style_space
 from garverse.garment.templates import get_template, topology
 from garverse.io.atomic import atomic_dir, write_json
@@ -215,11 +215,14 @@ def make_deformation_item(config: SynthConfig, category: str, index: int, root: 
         }, t0)
 
 
-def _pose_garment(vertices_mean: np.ndarray, faces: np.ndarray, ctx: BodyContext, bone_transforms: torch.Tensor,
-                  offsets: np.ndarray | None, smooth_iterations: int) -> np.ndarray:
-    """LBS(G + B~_s(beta) + T) of a mean-body garment with weights transferred from the body."""
+def pose_garment(vertices_mean: np.ndarray, faces: np.ndarray, ctx: BodyContext, bone_transforms: torch.Tensor,
+                 offsets: np.ndarray | None, smooth_iterations: int,
+                 skinning: SkinningTransfer | None = None) -> np.ndarray:
+    """LBS(G + B~_s(beta) + T) of a mean-body garment with weights transferred from the body
+    (``skinning``: that transfer when already computed for these vertices)."""
     mean = mean_body_context()
-    tr = transfer_skinning(vertices_mean, faces, mean.vertices_rest, mean.skin_weights, smooth_iterations)
+    tr = skinning if skinning is not None else transfer_skinning(vertices_mean, faces, mean.vertices_rest,
+                                                                 mean.skin_weights, smooth_iterations)
     shape_disp = tr.transfer_displacement(ctx.vertices_rest - mean.vertices_rest)
     t = np.zeros_like(vertices_mean) if offsets is None else offsets
     return compose.compose_fine(vertices_mean, shape_disp, t, tr.skin_weights, bone_transforms.double().numpy())
@@ -270,14 +273,14 @@ def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -
                                   config.skin_smoothing_iterations).skin_weights
     offsets = compose.deformation_offsets(d_rest, d_posed, d_weights, bone_t.double().numpy())
     body_posed = state.vertices_posed[0].double().numpy()
-    m_d = _pose_garment(m_l, faces, ctx, bone_t, offsets, config.skin_smoothing_iterations)
+    m_d = pose_garment(m_l, faces, ctx, bone_t, offsets, config.skin_smoothing_iterations)
     m_d = compose.resolve_collisions(m_d, body_posed, ctx.faces)
 
     others = []
     companion = COMPANION[category] if config.with_other_garments else None
     if companion is not None:
         tmpl = get_template(companion)
-        other = _pose_garment(tmpl.mesh.vertices, tmpl.mesh.faces, ctx, bone_t, None, config.skin_smoothing_iterations)
+        other = pose_garment(tmpl.mesh.vertices, tmpl.mesh.faces, ctx, bone_t, None, config.skin_smoothing_iterations)
         others.append(TriMesh(compose.resolve_collisions(other, body_posed, ctx.faces), tmpl.mesh.faces))
 
     garment = TriMesh(m_d, faces)
