@@ -21,8 +21,8 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Literal
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -63,6 +63,7 @@ class BodyStageResult:
     num_people: int
     people_boxes: list
     timings_s: dict
+    left_right_corrected: bool = False  # MediaPipe's back-view left/right swap undone
 
 
 def _largest_component_near(mask: np.ndarray, box) -> np.ndarray:
@@ -152,7 +153,8 @@ def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageCo
         masks = garment_masks(image.rgb, person_mask, uv, vis, torso_m, legs_m)
     timings["garment_masks"] = time.perf_counter() - t
     return BodyStageResult(image, fit, person_mask, masks, uv, vis, len(people),
-                           [list(map(float, p.landmark_box)) for p in people], timings)
+                           [list(map(float, p.landmark_box)) for p in people], timings,
+                           obs.left_right_corrected)
 
 
 def _resize_mask(m: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -234,6 +236,7 @@ def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
         "processed_size": list(img.size), "scale": img.scale,
         "num_people": res.num_people, "people_landmark_boxes_processed_px": res.people_boxes,
         "person": config.person,
+        "left_right_corrected": res.left_right_corrected,
         "unseen_keypoints": res.fit.unseen_keypoints,
         "garment_layout": res.masks.layout, "garment_mask_source": res.masks.source,
         "unseen_garments": list(res.masks.unseen),

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from garverse.recon.person import PersonObservation, run_pose
+from garverse.recon.person import PersonObservation, correct_back_view, run_pose
 
 logger = logging.getLogger(__name__)
 
@@ -143,6 +143,7 @@ def find_people(rgb: np.ndarray) -> tuple[list[PersonObservation], list[Proposal
             add(run_pose(rgb, box))
     if not found:
         raise NoPersonError("no person found in the photo")
+    found = [correct_back_view(rgb, o) for o in found]
     found.sort(key=lambda o: -o.area_px)
     logger.info("found %d person(s) from %d proposals", len(found), len(proposals))
     return found, proposals

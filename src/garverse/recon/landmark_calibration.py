@@ -84,7 +84,7 @@ class CalibrationData:
     def __len__(self) -> int:
         return len(self.torso_px)
 
-    def subset(self, index: np.ndarray) -> "CalibrationData":
+    def subset(self, index: np.ndarray) -> CalibrationData:
         return CalibrationData(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
 
 
@@ -160,7 +160,7 @@ def fit_landmark_offsets(data: CalibrationData, iterations: int = 200) -> np.nda
 # calibration views
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _template_skinning(category: str):
     from garverse.garment.bodyfit import mean_body_context
     from garverse.garment.skinning import transfer_skinning
@@ -172,9 +172,14 @@ def _template_skinning(category: str):
                                         mean.skin_weights, 10)
 
 
-def make_view(seed: int, index: int, image_size: int = 512) -> dict:
+def make_view(seed: int, index: int, image_size: int = 512, camera_config=None,
+              keep_image: bool = False) -> dict:
     """Render one calibration view and run MediaPipe on it; a dict record (``status`` says whether
-    it is usable: "ok", "no_person", "other_person" or "left_right_swapped")."""
+    it is usable: "ok", "no_person", "other_person" or "left_right_swapped").
+
+    ``camera_config``: a ``garverse.render.cameras.CameraConfig`` (default: the synthesis cameras
+    at ``image_size``); ``keep_image``: add the rendered "image" (H, W, 3) uint8 and MediaPipe's
+    "observation" to the record."""
     import torch
 
     from garverse.body.anny_body import get_body
@@ -213,8 +218,8 @@ def make_view(seed: int, index: int, image_size: int = 512) -> dict:
         v = pose_garment(mesh.vertices, mesh.faces, ctx, bone_t, None, 10, skinning)
         meshes.append(TriMesh(compose.resolve_collisions(v, body_posed, ctx.faces), mesh.faces))
     allv = np.concatenate([body_posed] + [m.vertices for m in meshes])
-    cam = sample_camera(rng, allv.min(0), allv.max(0), CameraConfig(width=image_size, height=image_size),
-                        points_world=allv)
+    cam_cfg = camera_config if camera_config is not None else CameraConfig(width=image_size, height=image_size)
+    cam = sample_camera(rng, allv.min(0), allv.max(0), cam_cfg, points_world=allv)
     rs = render_sample(meshes[0], TriMesh(body_posed, ctx.faces), meshes[1:], cam, rng)
     record = {"index": index, "category": category, "keypoints_world": kp, "keypoint_rotations": rot,
               "world_to_camera": cam.world_to_camera,
@@ -223,6 +228,8 @@ def make_view(seed: int, index: int, image_size: int = 512) -> dict:
     ys, xs = np.nonzero(labels > 0)
     truth_box = (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
     obs = run_pose(rs.image, _grow(truth_box, rs.image.shape, 0.25))
+    if keep_image:
+        record.update(image=rs.image, observation=obs)
     if obs is None:
         return {**record, "status": "no_person"}
     if _box_iou(obs.landmark_box, truth_box) < 0.5:

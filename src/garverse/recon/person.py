@@ -66,6 +66,9 @@ class PersonObservation:
     directions_camera: np.ndarray
     mask: np.ndarray
     box: tuple[int, int, int, int]
+    left_right_corrected: bool = False
+    """True when :func:`correct_back_view` relabelled left and right (a back view MediaPipe took
+    for a front view)."""
 
     @property
     def landmark_box(self) -> tuple[float, float, float, float]:
@@ -130,3 +133,79 @@ def run_pose(rgb: np.ndarray, box: tuple[int, int, int, int] | None = None) -> P
     if res.segmentation_mask is not None:
         mask[y0:y1, x0:x1] = np.asarray(res.segmentation_mask, np.float32)
     return PersonObservation(uv, vis, world, mask, (x0, y0, x1, y1))
+
+
+#: Each landmark's left/right partner (itself for the nose).
+MIRROR: tuple[int, ...] = tuple(
+    MP[n.replace("left", "\0").replace("right", "left").replace("\0", "right")] for n in LANDMARK_NAMES)
+#: A face in the head crop at least this confident (BlazeFace short range) means a front view.
+FACE_SCORE = 0.5
+#: MediaPipe's nose this much closer to the camera than the mean of its ears means "facing it".
+NOSE_IN_FRONT_M = 0.03
+
+
+@functools.lru_cache(maxsize=1)
+def _face_detector():
+    import mediapipe as mp
+
+    return mp.solutions.face_detection.FaceDetection(model_selection=0, min_detection_confidence=0.3)
+
+
+def mirrored(obs: PersonObservation) -> PersonObservation:
+    """The same person with left and right exchanged and facing the other way: landmark k takes
+    the values of its partner MIRROR[k]; metric positions keep x, y and negate z (depth about the
+    hip midpoint). Image positions, the mask and the box are unchanged."""
+    m = list(MIRROR)
+    d = obs.directions_camera[m].copy()
+    d[:, 2] *= -1.0
+    return PersonObservation(obs.landmarks_uv[m].copy(), obs.visibility[m].copy(), d, obs.mask, obs.box,
+                             not obs.left_right_corrected)
+
+
+def head_face_score(rgb: np.ndarray, obs: PersonObservation) -> float:
+    """Best BlazeFace (short range) score in a square crop around the head landmarks (0 if none).
+
+    The crop is centred on the mean of the nose, eyes and ears, half-side the larger of 1.5 ear
+    distances, half the shoulder distance and 16 px."""
+    uv = obs.landmarks_uv
+    head = uv[[MP[n] for n in ("nose", "left_eye", "right_eye", "left_ear", "right_ear")]]
+    c = head.mean(0)
+    ears = np.linalg.norm(uv[MP["left_ear"]] - uv[MP["right_ear"]])
+    shoulders = np.linalg.norm(uv[MP["left_shoulder"]] - uv[MP["right_shoulder"]])
+    half = max(1.5 * ears, 0.5 * shoulders, 16.0)
+    h, w = rgb.shape[:2]
+    x0, y0 = int(max(0, c[0] - half)), int(max(0, c[1] - half))
+    x1, y1 = int(min(w, c[0] + half)), int(min(h, c[1] + half))
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return 0.0
+    with _lock:
+        res = _face_detector().process(np.ascontiguousarray(rgb[y0:y1, x0:x1]))
+    return max((float(d.score[0]) for d in res.detections or []), default=0.0)
+
+
+def correct_back_view(rgb: np.ndarray, obs: PersonObservation) -> PersonObservation:
+    """Undo MediaPipe's left/right swap on back views.
+
+    MediaPipe sometimes reads a person seen from behind as facing the camera: its labels are then
+    mirrored (its "left shoulder" is the right one) and its depths reversed. The tell is a
+    contradiction between its metric landmarks, which put the nose in front of the ears (closer to
+    the camera by more than NOSE_IN_FRONT_M), and the image, where no face is found around the
+    head. Measured on rendered views (``garverse.recon.landmark_calibration.make_view``, 20 each;
+    docs/body.md): front views all had a face (scores 0.61-0.90) and the nose 6-12 cm in front;
+    side views mostly had no face but the nose within -2.4..+14 cm of the ears' depth; the back
+    views MediaPipe swapped had no face and the nose 3.4-11 cm in front. Side views (MediaPipe's
+    shoulder line deeper than wide) are left alone, as is a head that is not seen (nose or both
+    ears below visibility 0.5).
+    """
+    v = obs.visibility
+    if v[MP["nose"]] < VISIBILITY_SEEN or max(v[MP["left_ear"]], v[MP["right_ear"]]) < VISIBILITY_SEEN:
+        return obs
+    d = obs.directions_camera
+    nose_in_front = d[MP["nose"], 2] < 0.5 * (d[MP["left_ear"], 2] + d[MP["right_ear"], 2]) - NOSE_IN_FRONT_M
+    shoulders = d[MP["left_shoulder"]] - d[MP["right_shoulder"]]
+    # seen from the front or the back, the shoulder line runs across the image; seen from the side
+    # it runs in depth and a missing (profile) face says nothing
+    across = abs(shoulders[0]) >= abs(shoulders[2])
+    if nose_in_front and across and head_face_score(rgb, obs) < FACE_SCORE:
+        return mirrored(obs)
+    return obs
