@@ -237,3 +237,13 @@ def test_render_sample_backends_agree():
     # Colour images differ only at the few pixels whose visible face differs.
     diff = np.abs(a.image.astype(int) - b.image.astype(int)).max(axis=-1)
     assert (diff > 8).mean() < 0.02
+
+
+def test_background_photos_show_no_people(rng):
+    """Only people-free photos go behind the figure (a portrait there is a second, larger person)."""
+    from garverse.render.appearance import BACKGROUND_PHOTO_NAMES, GREY_TEXTURE_NAMES
+
+    assert "astronaut" not in BACKGROUND_PHOTO_NAMES
+    cfg = AppearanceConfig(background_weights=(("image", 1.0),))
+    names = {sample_appearance(rng, [2, 1], cfg)["background"]["image"] for _ in range(300)}
+    assert names == set(BACKGROUND_PHOTO_NAMES + GREY_TEXTURE_NAMES)

@@ -28,6 +28,11 @@ BackgroundKind = Literal["flat", "gradient", "noise", "image"]
 
 #: Colour photographs bundled with scikit-image (no download), used as backgrounds and prints.
 PHOTO_NAMES: tuple[str, ...] = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field")
+#: The photographs used as backgrounds: those without people. A portrait behind the figure (the
+#: astronaut) put a second, larger person in the frame: MediaPipe then found her instead of the
+#: rendered figure in 50 of 400 calibration views (garverse.recon.landmark_calibration), and which
+#: person a sample shows became ambiguous.
+BACKGROUND_PHOTO_NAMES: tuple[str, ...] = tuple(n for n in PHOTO_NAMES if n != "astronaut")
 #: Grey textures bundled with scikit-image, tinted before use.
 GREY_TEXTURE_NAMES: tuple[str, ...] = ("brick", "grass", "gravel")
 
@@ -201,7 +206,7 @@ def sample_appearance(rng: np.random.Generator, labels: Sequence[int],
         "noise_cells": int(rng.integers(3, 12)),
     }
     if bg_kind == "image":
-        name = str(rng.choice(PHOTO_NAMES + GREY_TEXTURE_NAMES))
+        name = str(rng.choice(BACKGROUND_PHOTO_NAMES + GREY_TEXTURE_NAMES))
         background["image"] = name
         background["crop_fraction"] = float(rng.uniform(0.5, 1.0))
         background["crop_origin"] = rng.uniform(0.0, 1.0, 2).tolist()
