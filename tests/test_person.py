@@ -91,3 +91,38 @@ def test_cli_bad_input_leaves_nothing(tmp_path, kind):
     assert main([str(p), "--out", str(out)]) == 2
     assert not out.exists()
     assert [x.name for x in tmp_path.iterdir() if x.name.startswith(".out")] == []
+
+
+@pytest.mark.parametrize("pad,flip", [(0.0, True), (0.25, False), (0.25, True)])
+def test_padded_and_mirrored_pose_maps_back(pad, flip):
+    """The fallback's transforms undone: the same landmarks, the person's own left and right."""
+    from garverse.recon.person import MP, run_pose, run_pose_transformed
+
+    rgb = _ryota()
+    a, b = run_pose(rgb), run_pose_transformed(rgb, pad, flip)
+    seen = a.visibility > 0.5
+    err = np.linalg.norm(a.landmarks_uv - b.landmarks_uv, axis=1)[seen]
+    assert np.median(err) < 4.0 and err.max() < 15.0
+    assert b.landmarks_uv[MP["left_shoulder"], 0] > b.landmarks_uv[MP["right_shoulder"], 0]
+    assert b.directions_camera[MP["left_shoulder"], 0] > b.directions_camera[MP["right_shoulder"], 0]
+    assert b.mask.shape == rgb.shape[:2]
+    from garverse.recon.masks import mask_iou
+
+    assert mask_iou(a.mask >= 0.5, b.mask >= 0.5) > 0.9
+
+
+def test_find_people_falls_back_to_transformed_frames(monkeypatch):
+    from garverse.recon import detect
+    from garverse.recon.person import run_pose_transformed
+
+    rgb = _ryota()
+    tried = []
+
+    def only_padded(img, pad=0.0, flip=False):
+        tried.append((pad, flip))
+        return run_pose_transformed(img, pad, flip) if (pad, flip) == (0.25, False) else None
+
+    monkeypatch.setattr(detect, "run_pose", lambda *a, **k: None)
+    monkeypatch.setattr(detect, "run_pose_transformed", only_padded)
+    people, _ = detect.find_people(rgb)
+    assert len(people) == 1 and tried == [(0.0, True), (0.25, False)]

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from garverse.recon.person import PersonObservation, correct_back_view, run_pose
+from garverse.recon.person import PersonObservation, correct_back_view, run_pose, run_pose_transformed
 
 logger = logging.getLogger(__name__)
 
@@ -30,6 +30,9 @@ logger = logging.getLogger(__name__)
 DETECT_MAX_SIDE_PX = 800
 #: Two observations whose landmark boxes overlap more than this are the same person.
 SAME_PERSON_IOU = 0.4
+#: (pad fraction of the height, mirrored) of the whole-frame retries when nobody was found.
+FALLBACK_TRANSFORMS: tuple[tuple[float, bool], ...] = ((0.0, True), (0.25, False), (0.25, True),
+                                                        (0.5, False), (0.5, True))
 
 
 class NoPersonError(ValueError):
@@ -141,6 +144,13 @@ def find_people(rgb: np.ndarray) -> tuple[list[PersonObservation], list[Proposal
             if any(b[0] <= cx <= b[2] and b[1] <= cy <= b[3] for b in (o.landmark_box for o in found)):
                 continue
             add(run_pose(rgb, box))
+    # Last resort when nobody was found: MediaPipe's detector misses some people who fill the
+    # frame edge to edge (it wants a margin) or whose pose it finds only mirrored; on 80 rendered
+    # views this found 4 of the 5 it had missed (docs/body.md).
+    for pad, flip in FALLBACK_TRANSFORMS:
+        if found:
+            break
+        add(run_pose_transformed(rgb, pad, flip))
     if not found:
         raise NoPersonError("no person found in the photo")
     found = [correct_back_view(rgb, o) for o in found]

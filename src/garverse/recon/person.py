@@ -209,3 +209,29 @@ def correct_back_view(rgb: np.ndarray, obs: PersonObservation) -> PersonObservat
     if nose_in_front and across and head_face_score(rgb, obs) < FACE_SCORE:
         return mirrored(obs)
     return obs
+
+
+def run_pose_transformed(rgb: np.ndarray, pad_fraction: float = 0.0, flip: bool = False) -> PersonObservation | None:
+    """MediaPipe pose on the whole frame padded by ``pad_fraction`` of its height on every side
+    (edge pixels repeated) and/or mirrored left-right, mapped back to ``rgb``'s pixels and to the
+    person's own left and right (a mirrored person's "left" is their right: labels exchanged by
+    MIRROR, metric x negated). For frames where MediaPipe's detector finds nobody as they are: a
+    person filling the frame edge to edge, or an unusual pose it finds only mirrored."""
+    h, w = rgb.shape[:2]
+    p = int(round(pad_fraction * h))
+    img = rgb[:, ::-1] if flip else rgb
+    if p > 0:
+        img = np.pad(img, ((p, p), (p, p), (0, 0)), mode="edge")
+    obs = run_pose(np.ascontiguousarray(img))
+    if obs is None:
+        return None
+    uv = obs.landmarks_uv - p
+    mask = obs.mask[p:p + h, p:p + w]
+    d = obs.directions_camera
+    vis = obs.visibility * ((uv[:, 0] >= 0) & (uv[:, 0] <= w) & (uv[:, 1] >= 0) & (uv[:, 1] <= h))
+    if flip:
+        m = list(MIRROR)
+        uv = np.stack([w - uv[:, 0], uv[:, 1]], 1)[m]
+        vis, d = vis[m], d[m] * np.array([-1.0, 1.0, 1.0])
+        mask = mask[:, ::-1]
+    return PersonObservation(uv, vis, d, np.ascontiguousarray(mask, dtype=np.float32), (0, 0, w, h))
