@@ -118,11 +118,17 @@ def test_find_people_falls_back_to_transformed_frames(monkeypatch):
     rgb = _ryota()
     tried = []
 
-    def only_padded(img, pad=0.0, flip=False):
+    answering = {(0.25, False), (0.25, True)}
+
+    def some(img, pad=0.0, flip=False):
         tried.append((pad, flip))
-        return run_pose_transformed(img, pad, flip) if (pad, flip) == (0.25, False) else None
+        return run_pose_transformed(img, pad, flip) if (pad, flip) in answering else None
 
     monkeypatch.setattr(detect, "run_pose", lambda *a, **k: None)
-    monkeypatch.setattr(detect, "run_pose_transformed", only_padded)
+    monkeypatch.setattr(detect, "run_pose_transformed", some)
     people, _ = detect.find_people(rgb)
-    assert len(people) == 1 and tried == [(0.0, True), (0.25, False)]
+    assert len(people) == 1 and set(tried) == set(detect.FALLBACK_TRANSFORMS)
+    # one reading alone is not confirmed: nobody
+    answering = {(0.25, False)}
+    with pytest.raises(detect.NoPersonError):
+        detect.find_people(rgb)

@@ -33,6 +33,8 @@ SAME_PERSON_IOU = 0.4
 #: (pad fraction of the height, mirrored) of the whole-frame retries when nobody was found.
 FALLBACK_TRANSFORMS: tuple[tuple[float, bool], ...] = ((0.0, True), (0.25, False), (0.25, True),
                                                         (0.5, False), (0.5, True))
+#: Two fallback readings within this fraction of the landmark box confirm each other.
+FALLBACK_AGREEMENT = 0.03
 
 
 class NoPersonError(ValueError):
@@ -107,6 +109,25 @@ def _grow(box, rgb_shape, frac: float) -> tuple[int, int, int, int]:
             min(w, int(np.ceil(cx + side_w / 2))), min(h, int(np.ceil(cy + side_h / 2))))
 
 
+def _fallback_pose(rgb: np.ndarray) -> PersonObservation | None:
+    """Last resort when nobody was found: MediaPipe's detector misses some people who fill the
+    frame edge to edge (it wants a margin) or whose pose it finds only mirrored. The whole frame
+    is retried under each of FALLBACK_TRANSFORMS; the first reading that another transform
+    confirms (median landmark distance below FALLBACK_AGREEMENT of its landmark box's longer
+    side) is taken. Unconfirmed readings were wrong bodies: on 80 rendered views, of the 5 people
+    missed, 4 were read, 2 of them confirmed (PA-MPJPE 70 / 74 mm), the 2 others (207 / 255 mm)
+    not (docs/body.md)."""
+    readings = [o for o in (run_pose_transformed(rgb, pad, flip) for pad, flip in FALLBACK_TRANSFORMS)
+                if o is not None]
+    for o in readings:
+        x0, y0, x1, y1 = o.landmark_box
+        size = max(x1 - x0, y1 - y0, 1.0)
+        if any(np.median(np.linalg.norm(o.landmarks_uv - q.landmarks_uv, axis=1)) < FALLBACK_AGREEMENT * size
+               for q in readings if q is not o):
+            return o
+    return None
+
+
 def find_people(rgb: np.ndarray) -> tuple[list[PersonObservation], list[Proposal]]:
     """All people found, largest first, and the box proposals that were tried.
 
@@ -144,13 +165,8 @@ def find_people(rgb: np.ndarray) -> tuple[list[PersonObservation], list[Proposal
             if any(b[0] <= cx <= b[2] and b[1] <= cy <= b[3] for b in (o.landmark_box for o in found)):
                 continue
             add(run_pose(rgb, box))
-    # Last resort when nobody was found: MediaPipe's detector misses some people who fill the
-    # frame edge to edge (it wants a margin) or whose pose it finds only mirrored; on 80 rendered
-    # views this found 4 of the 5 it had missed (docs/body.md).
-    for pad, flip in FALLBACK_TRANSFORMS:
-        if found:
-            break
-        add(run_pose_transformed(rgb, pad, flip))
+    if not found:
+        add(_fallback_pose(rgb))
     if not found:
         raise NoPersonError("no person found in the photo")
     found = [correct_back_view(rgb, o) for o in found]
