@@ -84,3 +84,31 @@ def test_waist_up_view_finds_upper_and_reports_lower_unseen():
     assert not m.lower_visible.any() and not m.full_visible.any()
     assert mask_iou(m.upper_visible, truth_upper) > 0.8
     assert not m.upper_visible[10:38].any()
+
+
+
+def test_masks_do_not_depend_on_what_ran_before():
+    """GrabCut's k-means draws from OpenCV's global RNG: the masks must not change with its state
+    (unseeded, ryota's moved by 21-100 pixels, the astronaut's by 13,500)."""
+    from pathlib import Path
+
+    import cv2
+
+    from garverse.io.image import load_image
+    from garverse.recon.person import run_pose
+
+    photo = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "ryota.png"
+    if not photo.is_file():
+        pytest.skip("shared real photos absent")
+    rgb = load_image(photo).rgb
+    obs = run_pose(rgb)
+    uv, vis, _ = obs.to_body_keypoints()
+    person = obs.mask >= 0.5
+    first = garment_masks(rgb, person, uv, vis)
+    for seed in (1, 2, 3):
+        cv2.setRNGSeed(seed)
+        cv2.kmeans(np.random.default_rng(seed).random((500, 3), np.float32), 4, None,
+                   (cv2.TERM_CRITERIA_MAX_ITER, 5, 0), 3, cv2.KMEANS_RANDOM_CENTERS)
+        again = garment_masks(rgb, person, uv, vis)
+        for name in ("upper_visible", "lower_visible", "full_visible", "upper_amodal", "lower_amodal"):
+            np.testing.assert_array_equal(getattr(first, name), getattr(again, name), err_msg=name)

@@ -34,6 +34,7 @@ from garverse.body.keypoints import K
 SAME_COLOUR_LAB = 14.0
 #: GrabCut runs on a copy whose longer side is at most this (speed).
 GRABCUT_MAX_SIDE_PX = 320
+GRABCUT_SEED = 0
 GRABCUT_ITERATIONS = 3
 LABELS = {"background": 0, "upper": 1, "lower": 2, "full": 3, "skin_or_other": 4}
 
@@ -163,6 +164,9 @@ def garment_masks(rgb: np.ndarray, person_mask: np.ndarray, keypoints_uv: np.nda
         tri[(not_garment > 0) | (cores[other] > 0)] = cv2.GC_BGD
         tri[cores[name] > 0] = cv2.GC_FGD
         bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+        # GrabCut's colour models start from k-means on OpenCV's global RNG: seed it, so that a
+        # photo's masks do not depend on what ran before in the process (IoU moved by up to 0.1)
+        cv2.setRNGSeed(GRABCUT_SEED)
         cv2.grabCut(np.ascontiguousarray(crop[..., ::-1]), tri, None, bgd, fgd, GRABCUT_ITERATIONS,
                     cv2.GC_INIT_WITH_MASK)
         visible[name] = ((tri == cv2.GC_FGD) | (tri == cv2.GC_PR_FGD)) & pm_c
