@@ -1,6 +1,7 @@
 """Garment masks: IoU metric, user override, automatic masks on a synthetic two-colour person."""
 
 import numpy as np
+import pytest
 
 from garverse.body.keypoints import K
 from garverse.recon.masks import LABELS, garment_masks, mask_iou, masks_from_labels
