@@ -67,6 +67,7 @@ def test_cli_writes_everything(tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert cam.width == 512 and params.pose_rotvec.shape[1:] == (104, 3)
     assert set(report["timings_s"]) >= {"detect_and_pose", "body_fit", "garment_masks", "total"}
+    assert report["left_right_corrected"] is False  # a front view
     labels = np.asarray(Image.open(out / "masks.png"))
     assert (labels == 1).sum() > 5000 and (labels == 2).sum() > 5000  # hoodie and trousers
 

@@ -188,6 +188,8 @@ def render_overlay(res: BodyStageResult, body_outline: np.ndarray) -> np.ndarray
         cv2.drawContours(img, cs, -1, colour, 1, lineType=cv2.LINE_AA)
     legend = [f"{n}: {'unseen' if n in res.masks.unseen else ('found' if getattr(res.masks, n + '_visible').any() else 'none')}"
               for n in ("upper", "lower")] + [f"layout {res.masks.layout}"]
+    if res.left_right_corrected:
+        legend.append("back view: left/right relabelled")
     for i, line in enumerate(legend):
         cv2.putText(img, line, (6, 16 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     img = np.ascontiguousarray(img.astype(np.uint8))
