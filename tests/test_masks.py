@@ -113,3 +113,30 @@ def test_masks_do_not_depend_on_what_ran_before():
         again = garment_masks(rgb, person, uv, vis)
         for name in ("upper_visible", "lower_visible", "full_visible", "upper_amodal", "lower_amodal"):
             np.testing.assert_array_equal(getattr(first, name), getattr(again, name), err_msg=name)
+
+
+def test_bare_legs_below_a_dress_are_not_garment():
+    """Skin-coloured pixels (the face's colour) are 'probably not garment': the legs below a
+    knee-length dress stay out of its mask."""
+    h, w = 200, 120
+    skin = (225, 175, 145)
+    rgb = np.full((h, w, 3), 90, np.uint8)
+    person = np.zeros((h, w), bool)
+    person[10:40, 48:72] = True      # head
+    person[40:150, 30:90] = True     # dress, shoulders to knees
+    person[150:195, 40:56] = True    # bare shins
+    person[150:195, 64:80] = True
+    rgb[person] = skin
+    rgb[40:150, 30:90] = (40, 120, 60)
+    rgb = np.clip(rgb.astype(int) + np.random.default_rng(0).integers(-6, 6, rgb.shape), 0, 255).astype(np.uint8)
+    kp, vis = np.zeros((23, 2)), np.zeros(23)
+    for name, (u, v) in {"nose": (60, 25), "left_shoulder": (80, 45), "right_shoulder": (40, 45),
+                         "left_hip": (72, 100), "right_hip": (48, 100), "left_knee": (72, 145),
+                         "right_knee": (48, 145), "left_ankle": (72, 190), "right_ankle": (48, 190)}.items():
+        kp[K[name]], vis[K[name]] = (u, v), 1.0
+    m = garment_masks(rgb, person, kp, vis)
+    assert m.layout == "full"
+    dress = np.zeros_like(person)
+    dress[40:150, 30:90] = True
+    assert mask_iou(m.full_visible, dress) > 0.9
+    assert m.full_visible[155:195].sum() < 0.05 * person[155:195].sum()

@@ -186,8 +186,9 @@ def render_overlay(res: BodyStageResult, body_outline: np.ndarray) -> np.ndarray
         m = getattr(res.masks, f"{name}_amodal").astype(np.uint8)
         cs, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(img, cs, -1, colour, 1, lineType=cv2.LINE_AA)
+    parts = ("full",) if res.masks.layout == "full" else ("upper", "lower")
     legend = [f"{n}: {'unseen' if n in res.masks.unseen else ('found' if getattr(res.masks, n + '_visible').any() else 'none')}"
-              for n in ("upper", "lower")] + [f"layout {res.masks.layout}"]
+              for n in parts] + [f"layout {res.masks.layout}"]
     if res.left_right_corrected:
         legend.append("back view: left/right relabelled")
     for i, line in enumerate(legend):
