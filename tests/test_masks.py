@@ -140,3 +140,25 @@ def test_bare_legs_below_a_dress_are_not_garment():
     dress[40:150, 30:90] = True
     assert mask_iou(m.full_visible, dress) > 0.9
     assert m.full_visible[155:195].sum() < 0.05 * person[155:195].sum()
+
+
+def test_colour_overlap_hand_computed():
+    from garverse.recon.masks import colour_overlap
+
+    a = np.array([[10, 130, 130]] * 4 + [[200, 130, 130]] * 4, float)   # two bins, half each
+    b = np.array([[10, 130, 130]] * 8, float)                          # all in the first
+    assert colour_overlap(a, a) == pytest.approx(1.0)
+    assert colour_overlap(a, b) == pytest.approx(np.sqrt(0.5))         # sqrt(0.5 * 1) + sqrt(0.5 * 0)
+    assert colour_overlap(b, np.array([[200, 130, 130]] * 3, float)) == 0.0
+    assert colour_overlap(a, np.zeros((0, 3))) == 0.0
+
+
+def test_striped_dress_is_one_garment():
+    """A dress in two-colour stripes: both cores hold both colours -> one full-length garment."""
+    rgb, person, kp, vis = _synthetic_person()
+    for r in range(40, 190, 12):
+        rgb[r:r + 6][person[r:r + 6]] = (30, 30, 200)
+        rgb[r + 6:r + 12][person[r + 6:r + 12]] = (200, 30, 30)
+    rgb[10:40, 48:72] = (230, 180, 150)
+    m = garment_masks(rgb, person, kp, vis)
+    assert m.layout == "full"
