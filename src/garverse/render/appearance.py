@@ -29,9 +29,9 @@ BackgroundKind = Literal["flat", "gradient", "noise", "image"]
 #: Colour photographs bundled with scikit-image (no download), used as backgrounds and prints.
 PHOTO_NAMES: tuple[str, ...] = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field")
 #: The photographs used as backgrounds: those without people. A portrait behind the figure (the
-#: astronaut) put a second, larger person in the frame: MediaPipe then found her instead of the
-#: rendered figure in 50 of 400 calibration views (garverse.recon.landmark_calibration), and which
-#: person a sample shows became ambiguous.
+#: astronaut) put a second, larger person in the frame: in every inspected render where MediaPipe
+#: found someone other than the figure (4 of 4), it had found her; which person a sample shows
+#: became ambiguous.
 BACKGROUND_PHOTO_NAMES: tuple[str, ...] = tuple(n for n in PHOTO_NAMES if n != "astronaut")
 #: Grey textures bundled with scikit-image, tinted before use.
 GREY_TEXTURE_NAMES: tuple[str, ...] = ("brick", "grass", "gravel")
