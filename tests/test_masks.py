@@ -162,3 +162,22 @@ def test_striped_dress_is_one_garment():
     rgb[10:40, 48:72] = (230, 180, 150)
     m = garment_masks(rgb, person, kp, vis)
     assert m.layout == "full"
+
+
+def test_lower_amodal_reaches_the_waist_under_the_top():
+    """Trousers run up under the shirt to the waist: the amodal lower mask takes the body's pelvis
+    from WAISTBAND_ABOVE_HIPS of the torso above the hips down (not above it)."""
+    from garverse.recon.masks import WAISTBAND_ABOVE_HIPS
+
+    rgb, person, kp, vis = _synthetic_person()
+    torso_body = np.zeros_like(person)
+    torso_body[42:122, 34:86] = True
+    legs_body = np.zeros_like(person)
+    legs_body[118:190, 37:83] = True
+    m = garment_masks(rgb, person, kp, vis, torso_body, legs_body)
+    hip_y, sh_y = 108, 45
+    waist = int(hip_y - WAISTBAND_ABOVE_HIPS * (hip_y - sh_y))
+    assert m.lower_amodal[waist + 1:110, 40:80].mean() > 0.95      # hidden by the shirt, still trousers
+    assert not m.lower_amodal[:waist - 1].any()
+    assert not m.lower_visible[waist + 1:108, 40:80].any()          # the shirt is what is seen there
+    assert m.upper_amodal[60:100, 40:80].all()

@@ -44,6 +44,8 @@ COLOUR_HISTOGRAM_BINS = (6, 8, 8)
 #: GrabCut runs on a copy whose longer side is at most this (speed).
 GRABCUT_MAX_SIDE_PX = 320
 GRABCUT_SEED = 0
+#: How far above the hips (fraction of the hip-shoulder height) a lower garment's hidden waistband reaches.
+WAISTBAND_ABOVE_HIPS = 0.15
 #: CIELAB distance to the face's colour under which a pixel is probably bare skin (None: no skin cue).
 SKIN_LAB: float | None = 18.0
 GRABCUT_ITERATIONS = 3
@@ -220,15 +222,26 @@ def garment_masks(rgb: np.ndarray, person_mask: np.ndarray, keypoints_uv: np.nda
 
     upper, lower = to_full(visible["upper"]), to_full(visible["lower"])
 
-    def amodal(vis_mask, body_part):
+    def amodal(vis_mask, body_part, top_row=None):
         if body_part is None or not vis_mask.any():
             return vis_mask.copy()
         r = np.nonzero(vis_mask.any(axis=1))[0]
+        r0 = r.min() if top_row is None else min(r.min(), top_row)
         band = np.zeros_like(vis_mask)
-        band[r.min():r.max() + 1] = True
+        band[r0:r.max() + 1] = True
         return vis_mask | (body_part & band)
 
-    upper_a, lower_a = amodal(upper, torso_mask_body), amodal(lower, legs_mask_body)
+    # A lower garment reaches the waist even where the top hides it: from WAISTBAND_ABOVE_HIPS of
+    # the torso above the hips down, the body's pelvis counts with its legs.
+    lower_body, waist_row = legs_mask_body, None
+    if legs_mask_body is not None and torso_mask_body is not None and _seen(
+            vis, "left_hip", "right_hip", "left_shoulder", "right_shoulder"):
+        kp_full = np.asarray(keypoints_uv, np.float64)
+        hip_y = 0.5 * (kp_full[K["left_hip"], 1] + kp_full[K["right_hip"], 1])
+        sh_y = 0.5 * (kp_full[K["left_shoulder"], 1] + kp_full[K["right_shoulder"], 1])
+        waist_row = int(np.clip(hip_y - WAISTBAND_ABOVE_HIPS * (hip_y - sh_y), 0, h - 1))
+        lower_body = legs_mask_body | (torso_mask_body & (np.arange(h)[:, None] >= waist_row))
+    upper_a, lower_a = amodal(upper, torso_mask_body), amodal(lower, lower_body, waist_row)
     unseen = tuple(k for k in ("upper", "lower") if not cores[k].any())
     if layout == "full":
         full, full_a = upper | lower, upper_a | lower_a
