@@ -12,7 +12,8 @@ from garverse.body.fit import FitConfig, _prepared, fit_body, fitting_camera
 from garverse.body.keypoints import K, keypoint_weights, keypoints_from_vertices
 from garverse.body.poses import sample_pose
 from garverse.core.camera import PerspectiveCamera
-from garverse.recon.landmark_calibration import (COCO17_MIRROR, CalibrationData, fit_landmark_offsets,
+from garverse.body.keypoints import COCO17_MIRROR
+from garverse.recon.landmark_calibration import (CalibrationData, fit_landmark_offsets,
                                                  keypoint_rotation_weights, landmark_offset_residuals,
                                                  load_landmark_offsets, make_view, project,
                                                  save_offsets, torso_size_px)

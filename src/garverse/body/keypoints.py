@@ -20,6 +20,16 @@ COCO23_LABELS: tuple[str, ...] = (
 COCO17_LABELS = COCO23_LABELS[:17]
 K = {name: i for i, name in enumerate(COCO23_LABELS)}
 
+
+def mirror_label(name: str) -> str:
+    """The left/right partner of a keypoint or landmark name ("left_knee" <-> "right_knee";
+    unsided names such as "nose" are their own partner)."""
+    return name.replace("left", "\0").replace("right", "left").replace("\0", "right")
+
+
+#: COCO-17 index of each keypoint's left/right partner.
+COCO17_MIRROR: tuple[int, ...] = tuple(COCO17_LABELS.index(mirror_label(n)) for n in COCO17_LABELS)
+
 @functools.lru_cache(maxsize=1)
 def _regressor(model_id: int, model):
     import anny

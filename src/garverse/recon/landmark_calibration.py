@@ -48,12 +48,12 @@ from pathlib import Path
 
 import numpy as np
 
+from garverse.body.keypoints import COCO17_MIRROR
+
 logger = logging.getLogger(__name__)
 
 ASSET = Path(__file__).resolve().parents[1] / "assets" / "mediapipe_landmark_offsets.json"
 SCHEMA_VERSION = 1
-#: COCO-17 left/right partner of each keypoint (for the left-right swap test).
-COCO17_MIRROR = (0, 2, 1, 4, 3, 6, 5, 8, 7, 10, 9, 12, 11, 14, 13, 16, 15)
 HUBER_DELTA = 0.05
 OFFSET_PRIOR_M = 0.02
 OFFSET_PRIOR_WEIGHT = 1e-6

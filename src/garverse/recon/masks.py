@@ -19,9 +19,9 @@ garment on the person's crop, with its trimap seeded from body regions instead o
 
 Overlaps are resolved by the waist line. A full-length garment (dress, long coat, jumpsuit) is
 declared when the upper and lower cores' colour distributions overlap (Bhattacharyya coefficient
-of their CIELAB histograms at least :data:`SAME_GARMENT_OVERLAP`); its mask is then the union. Amodal masks add the fitted body's projected
-torso (upper) / legs (lower) inside the garment's vertical extent: what arms, hands or the other
-garment hide.
+of their CIELAB histograms at least :data:`SAME_GARMENT_OVERLAP`); its mask is then the union.
+Amodal masks add the fitted body's projected torso (upper) / legs (lower) inside the garment's
+vertical extent: what arms, hands or the other garment hide.
 
 All masks are (H, W) bool in the processed image; keypoints use anny's COCO-23 order.
 """
@@ -43,12 +43,13 @@ SAME_GARMENT_OVERLAP = 0.5
 COLOUR_HISTOGRAM_BINS = (6, 8, 8)
 #: GrabCut runs on a copy whose longer side is at most this (speed).
 GRABCUT_MAX_SIDE_PX = 320
+GRABCUT_ITERATIONS = 3
+#: Seed of OpenCV's RNG before each GrabCut (its k-means initialisation draws from it).
 GRABCUT_SEED = 0
 #: How far above the hips (fraction of the hip-shoulder height) a lower garment's hidden waistband reaches.
 WAISTBAND_ABOVE_HIPS = 0.15
 #: CIELAB distance to the face's colour under which a pixel is probably bare skin (None: no skin cue).
 SKIN_LAB: float | None = 18.0
-GRABCUT_ITERATIONS = 3
 LABELS = {"background": 0, "upper": 1, "lower": 2, "full": 3, "skin_or_other": 4}
 
 
@@ -178,15 +179,14 @@ def garment_masks(rgb: np.ndarray, person_mask: np.ndarray, keypoints_uv: np.nda
         "lower": rows >= waist_y - 0.25 * torso_len,
     }
     bg_sure = cv2.dilate(pm_c.astype(np.uint8), np.ones((5, 5), np.uint8)) == 0
+    lab = cv2.cvtColor(crop, cv2.COLOR_RGB2LAB).astype(np.float32)
     skin_like = np.zeros((ch, cw), bool)
     if SKIN_LAB is not None and _seen(vis, "nose"):
         face = np.zeros((ch, cw), np.uint8)
         cv2.circle(face, tuple(np.round(pt("nose")).astype(int)), max(2, int(0.12 * shoulder_w)), 1, -1)
         face = (face > 0) & pm_c
         if face.sum() >= 5:
-            lab_c = cv2.cvtColor(crop, cv2.COLOR_RGB2LAB).astype(np.float32)
-            skin = np.median(lab_c[face], 0)
-            skin_like = np.linalg.norm(lab_c - skin, axis=-1) < SKIN_LAB
+            skin_like = np.linalg.norm(lab - np.median(lab[face], 0), axis=-1) < SKIN_LAB
     visible = {}
     for name, other in (("upper", "lower"), ("lower", "upper")):
         if not cores[name].any():
@@ -210,7 +210,6 @@ def garment_masks(rgb: np.ndarray, person_mask: np.ndarray, keypoints_uv: np.nda
 
     layout = "upper+lower"
     if cores["upper"].any() and cores["lower"].any():
-        lab = cv2.cvtColor(crop, cv2.COLOR_RGB2LAB).astype(np.float64)
         if colour_overlap(lab[cores["upper"] > 0], lab[cores["lower"] > 0]) >= SAME_GARMENT_OVERLAP:
             layout = "full"
 

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from garverse.body.keypoints import mirror_label
+
 NUM_LANDMARKS = 33
 #: MediaPipe landmark names in index order (BlazePose topology).
 LANDMARK_NAMES: tuple[str, ...] = (
@@ -136,8 +138,7 @@ def run_pose(rgb: np.ndarray, box: tuple[int, int, int, int] | None = None) -> P
 
 
 #: Each landmark's left/right partner (itself for the nose).
-MIRROR: tuple[int, ...] = tuple(
-    MP[n.replace("left", "\0").replace("right", "left").replace("\0", "right")] for n in LANDMARK_NAMES)
+MIRROR: tuple[int, ...] = tuple(MP[mirror_label(n)] for n in LANDMARK_NAMES)
 #: A face in the head crop at least this confident (BlazeFace short range) means a front view.
 FACE_SCORE = 0.5
 #: MediaPipe's nose this much closer to the camera than the mean of its ears means "facing it".
