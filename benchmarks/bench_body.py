@@ -39,8 +39,9 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
+from _machine import print_machine
 from garverse.recon.body_stage import BodyStageConfig, run_body_stage
-from garverse.recon.masks import mask_iou
+from garverse.geometry.iou import mask_iou
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 
@@ -90,7 +91,7 @@ def _joints_camera(body, params, world_to_camera) -> np.ndarray:
 
 def run_synthetic(root: Path, out: Path) -> None:
     from garverse.body.anny_body import get_body
-    from garverse.recon.detect import _box_iou
+    from garverse.geometry.iou import box_iou
     from garverse.core.body import BodyParams
     from garverse.recon.body_stage import body_part_masks, process_photo, render_overlay
 
@@ -112,7 +113,7 @@ def run_synthetic(root: Path, out: Path) -> None:
             # best overlaps the rendered person's box
             ys, xs = np.nonzero(labels > 0)
             truth_box = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
-            overlaps = [_box_iou(b, truth_box) for b in res.people_boxes]
+            overlaps = [box_iou(b, truth_box) for b in res.people_boxes]
             best = int(np.argmax(overlaps))
             if best != 0:
                 print(f"{key}: {res.num_people} people found, evaluating #{best} (the rendered one)")
@@ -179,7 +180,10 @@ def main() -> None:
     ap.add_argument("--data", default=str(DATA))
     ap.add_argument("--synthetic", default=None, help="garverse synth output directory (with renders)")
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    from garverse.core.compute import configure_threads
+
+    configure_threads()
+    print_machine()
     data = Path(args.data)
     out = Path(args.out)
     if args.synthetic:
@@ -204,7 +208,7 @@ def main() -> None:
             score, err = pck(rep["keypoints_uv_fitted_original_px"], kp)
             print(f"  PCK@0.1 (torso) fitted body: {score:.3f}; per-keypoint error px: {np.round(err).astype(int).tolist()}")
             from garverse.io.image import load_image
-            from garverse.recon.person import run_pose
+            from garverse.vision.person import run_pose
 
             obs = run_pose(load_image(data / name).rgb)
             uv, _, _ = obs.to_body_keypoints()

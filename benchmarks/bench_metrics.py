@@ -18,6 +18,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 
+from _machine import machine_info, print_machine
+
 
 def _timed(fn, repeats: int) -> dict:
     runs = []
@@ -37,9 +39,11 @@ def main() -> None:
     args = ap.parse_args()
     if args.repeats < 1:
         raise SystemExit("--repeats must be >= 1")
+    print_machine()
 
     from garverse.evaluate.fixtures import sphere_mesh
-    from garverse.evaluate.metrics import boundary_iou, silhouette_iou, surface_metrics, volume_iou
+    from garverse.evaluate.metrics import silhouette_iou
+    from garverse.geometry.metrics import boundary_iou, surface_metrics, volume_iou
     from garverse.geometry.nearest import MeshProximity
     from garverse.geometry.sampling import sample_surface
 
@@ -65,7 +69,7 @@ def main() -> None:
         "silhouette_iou (512 x 512)": lambda: silhouette_iou(mask_a, mask_b),
     }
     out = {"num_vertices": int(a.num_vertices), "num_faces": int(a.num_faces), "repeats": args.repeats,
-           "num_samples": args.num_samples, "num_volume_samples": args.num_volume_samples, "timings": {}}
+           "num_samples": args.num_samples, "num_volume_samples": args.num_volume_samples, "machine": machine_info(), "timings": {}}
     print(f"meshes: {a.num_vertices} vertices, {a.num_faces} faces; N = {args.num_samples}, "
           f"M = {args.num_volume_samples}; medians of {args.repeats} runs")
     for name, fn in cases.items():

@@ -14,9 +14,10 @@ import time
 
 import numpy as np
 
+from _machine import print_machine
+
 
 def main() -> None:
-    import torch
 
     from garverse.core.categories import CATEGORIES
     from garverse.garment.bodyfit import mean_body_context
@@ -25,13 +26,17 @@ def main() -> None:
     from garverse.garment.style import style_space
     from garverse.garment.templates import topology
 
-    torch.set_num_threads(1)
+    from garverse.core.compute import configure_threads
+
+
+    configure_threads()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train", type=int, default=100)
     ap.add_argument("--test", type=int, default=20)
     ap.add_argument("--categories", nargs="+", default=list(CATEGORIES))
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    print_machine()
     ctx = mean_body_context()
     print("| category | vertices | train | test | components | explained var | train mean / max mm | test mean / max mm | s per garment |")
     print("|---|---|---|---|---|---|---|---|---|")

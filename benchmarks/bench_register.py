@@ -20,7 +20,8 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
-import torch
+
+from _machine import machine_info, print_machine
 
 
 #: --protocol-templates cases: (target spec, boundary kind, band axis, with dropped regions).
@@ -49,17 +50,20 @@ def main() -> None:
     ap.add_argument("--protocol-templates", action="store_true",
                     help="instead: the evaluation protocol on the real category templates (noise-free and realistic)")
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    from garverse.core.compute import configure_threads
+
+    configure_threads()
+    print_machine()
 
     if args.protocol_templates:
         return protocol_templates(args)
     import trimesh
 
     from garverse.evaluate.fixtures import skirt_template
-    from garverse.evaluate.metrics import surface_metrics
-    from garverse.evaluate.protocol import NOISE_FREE, REALISTIC, implicit_like_target
+    from garverse.geometry.metrics import surface_metrics
     from garverse.register import BoundaryTarget, RegistrationConfig, fit_strip, nicp
-    from garverse.register.nicp import _normaliser
+    from garverse.register.nicp import normalising_frame
+    from garverse.register.protocol import NOISE_FREE, REALISTIC, implicit_like_target
 
     coarse = skirt_template(args.rows, args.cols)
     gt = skirt_template(args.rows, args.cols, fold_amplitude_m=0.025, num_folds=7, tilt_m=0.05,
@@ -68,7 +72,7 @@ def main() -> None:
     cfg = RegistrationConfig()
 
     # shared landmarks: our boundary strip fits (not part of either timing)
-    c, s = _normaliser(coarse.mesh.vertices)
+    c, s = normalising_frame(coarse.mesh.vertices)
     idx, pos = [], []
     for b in coarse.boundaries:
         curve = gt.vertices[b.vertex_indices]
@@ -80,7 +84,7 @@ def main() -> None:
 
     if args.repeats < 1:
         raise SystemExit("--repeats must be >= 1")
-    out = {"num_vertices": coarse.mesh.num_vertices, "num_target_vertices": target.num_vertices,
+    out = {"machine": machine_info(), "num_vertices": coarse.mesh.num_vertices, "num_target_vertices": target.num_vertices,
            "repeats": args.repeats, "start_chamfer_mm": surface_metrics(coarse.mesh, gt).chamfer_mm}
     no_polish = dataclasses.replace(cfg.nicp, polish_iterations=0)
     src = trimesh.Trimesh(coarse.mesh.vertices, coarse.mesh.faces, process=False)
@@ -127,7 +131,7 @@ def protocol_templates(args) -> None:
     = realistic with two 3 cm balls removed away from the boundaries); boundary targets = the true
     boundary curves ("curve") or the target surface inside 15 mm tubes around them ("band", the
     tube's centre line known, or estimated from the band: "band_est_axis")."""
-    from garverse.evaluate.protocol import (NOISE_FREE, REALISTIC, deformed_ground_truth, run_protocol,
+    from garverse.register.protocol import (NOISE_FREE, REALISTIC, deformed_ground_truth, run_protocol,
                                             thin_part_drop_regions)
     from garverse.garment.templates import get_template
     from garverse.register import registration_config

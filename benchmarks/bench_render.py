@@ -18,6 +18,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 
+from _machine import print_machine
+
 
 def _hip_tube(body_vertices: np.ndarray, num_rings: int = 63, num_around: int = 160):
     """An open tube (skirt-like, ~10k vertices) around the hips, fitted to the torso's extent."""
@@ -56,6 +58,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--backend", choices=["auto", "gl", "raycast"], default="auto")
     args = ap.parse_args(argv)
+    print_machine()
 
     from garverse.body.anny_body import get_body
     from garverse.core import TriMesh

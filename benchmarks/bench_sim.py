@@ -26,13 +26,17 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 
+from _machine import print_machine
+
 
 # ---------------------------------------------------------------------------------------- fixtures
 def load_body(pose: str = "rest") -> tuple[np.ndarray, np.ndarray]:
     """Mean anny body, (13718, 3) float64 vertices and (27420, 3) faces; pose 'rest' or 'walk'."""
-    import torch
 
-    torch.set_num_threads(1)
+    from garverse.core.compute import configure_threads
+
+
+    configure_threads()
     from garverse.body.anny_body import get_body
 
     body = get_body()
@@ -227,6 +231,7 @@ def main() -> None:
     if args.one:
         print(json.dumps(run_one(args.one, args.preset, args.seed, args.png)))
         return
+    print_machine("each measurement in its own subprocess, torch 1 thread")
     presets = {"drape": "drape_fast", "deform": "deform_fast", "wrinkle": "wrinkle_fast"}
     rows = {}
     for kind in args.kinds.split(","):

@@ -22,13 +22,18 @@ import tempfile
 import time
 from pathlib import Path
 
+from _machine import print_machine
+from garverse.synth.config import DATABASES
+
 
 def _measure(db: str, config, category: str, index: int, root: str) -> tuple[float, float]:
     import resource
 
-    import torch
 
-    torch.set_num_threads(1)
+    from garverse.core.compute import configure_threads
+
+
+    configure_threads()
     from garverse.synth import items
 
     # Warm-up outside the timing: imports, anny, warp kernels (compiled once, cached on disk).
@@ -44,9 +49,24 @@ def _measure(db: str, config, category: str, index: int, root: str) -> tuple[flo
     return wall, peak_mb
 
 
+def timing_config(preset, categories, repeats: int):
+    """The preset with every source database exactly ``repeats`` items long.
+
+    The benchmark makes items 0 .. repeats-1 of each database, and a fine item draws its style,
+    detail and deformation sources from the config's database sizes; with the preset's sizes it would
+    read items that were never made. Item functions use the counts only to draw sources, so the
+    timings are those of the preset's items; the throughput uses the preset's real ratios.
+    """
+    config = dataclasses.replace(preset, categories=tuple(categories), workers=1, num_fine=repeats,
+                                 style_per_fine=1.0, detail_per_fine=1.0, deformation_per_fine=1.0,
+                                 min_style=repeats)
+    assert all(config.count(db) == repeats for db in DATABASES), {db: config.count(db) for db in DATABASES}
+    return config
+
+
 def main() -> None:
     from garverse.core.categories import CATEGORIES
-    from garverse.synth.config import DATABASES, PRESETS
+    from garverse.synth.config import PRESETS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--categories", nargs="+", default=list(CATEGORIES))
@@ -55,10 +75,8 @@ def main() -> None:
     args = ap.parse_args()
     repeats = max(1, args.repeats)
     preset = PRESETS[args.preset]
-    # The style database only needs as many items as are timed (detail / deformation / fine items
-    # draw their sources from it); the throughput below uses the preset's real database ratios.
-    config = dataclasses.replace(preset, categories=tuple(args.categories), workers=1,
-                                 num_fine=max(preset.num_fine, repeats), style_per_fine=0.0, min_style=repeats)
+    config = timing_config(preset, args.categories, repeats)
+    print_machine("workers: 1 process at a time, torch 1 thread")
     ctx = mp.get_context("spawn")
     rows = []
     with tempfile.TemporaryDirectory() as tmp, cf.ProcessPoolExecutor(1, mp_context=ctx, max_tasks_per_child=1) as pool:

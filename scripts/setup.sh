@@ -19,6 +19,8 @@ PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/pip install -q --disable-pip-version-check -r requirements.lock
-.venv/bin/pip install -q --disable-pip-version-check --no-deps -e .
+# requirements.lock already pins the full set (base + the dataset and test extras, pytest included):
+# --no-deps skips a second resolution, and naming the extras records that this venv has them.
+.venv/bin/pip install -q --disable-pip-version-check --no-deps -e ".[dataset,test]"
 .venv/bin/python -m garverse.body.cache
 echo "garverse is set up: .venv/bin/garverse --help"

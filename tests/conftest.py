@@ -1,16 +1,50 @@
-"""Shared test setup: one thread per process (2-core machines oversubscribe badly), fixed seeds,
-tolerances named once, and the body model loaded once per test session."""
+"""Shared test setup: the thread policy (one thread unless OMP_NUM_THREADS says otherwise, so the
+suite can be run with 1 and 2 threads), fixed seeds, tolerances and the shared-data location named
+once, and the body model loaded once per test session."""
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-os.environ.setdefault("MKL_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", os.environ["OMP_NUM_THREADS"])
 
 import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(1)
+from garverse.core.compute import configure_threads
+
+configure_threads(int(os.environ["OMP_NUM_THREADS"]))
+
+#: The workplace's shared folder (real photos with licences, CCP): beside the checkout, or
+#: ``$GARVERSE_SHARED_DIR``. With ``GARVERSE_REQUIRE_SHARED=1`` (CI) a missing file fails the test
+#: instead of skipping it.
+SHARED_DIR = Path(os.environ.get("GARVERSE_SHARED_DIR") or Path(__file__).resolve().parents[2] / "shared")
+REAL_DIR = SHARED_DIR / "data" / "real"
+REQUIRE_SHARED = os.environ.get("GARVERSE_REQUIRE_SHARED") == "1"
+
+
+def _missing_reason(path: Path) -> str:
+    return f"shared data file {path} absent (set GARVERSE_SHARED_DIR to the folder holding data/real)"
+
+
+def requires_real(*names: str):
+    """Mark for tests that read real photos ``REAL_DIR/<name>``: skipped, with the path in the
+    reason, when one is absent (failed instead under ``GARVERSE_REQUIRE_SHARED=1``)."""
+    missing = [REAL_DIR / n for n in names if not (REAL_DIR / n).is_file()]
+    if missing and REQUIRE_SHARED:
+        raise FileNotFoundError(_missing_reason(missing[0]))
+    return pytest.mark.skipif(bool(missing), reason=_missing_reason(missing[0]) if missing else "")
+
+
+def real_photo(name: str) -> Path:
+    """Path of a real photo, or skip (fail under ``GARVERSE_REQUIRE_SHARED=1``) with the reason."""
+    path = REAL_DIR / name
+    if not path.is_file():
+        if REQUIRE_SHARED:
+            pytest.fail(_missing_reason(path))
+        pytest.skip(_missing_reason(path))
+    return path
 
 #: Tolerances, named once (float32 skinning / geometry round-off).
 ATOL_F32 = 1e-5
@@ -23,6 +57,14 @@ def body():
     from garverse.body.anny_body import get_body
 
     return get_body()
+
+
+@pytest.fixture(scope="session")
+def body64():
+    """The anny body adapter in float64 (exact identities, free of float32 round-off)."""
+    from garverse.body.anny_body import get_body
+
+    return get_body(torch.float64)
 
 
 @pytest.fixture

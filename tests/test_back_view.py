@@ -1,13 +1,11 @@
 """MediaPipe's left/right swap on back views: detected and undone, front and side views kept."""
 
-from pathlib import Path
 
 import numpy as np
-import pytest
 
-from garverse.recon.person import MIRROR, MP, PersonObservation, correct_back_view, mirrored
+from garverse.vision.person import MIRROR, MP, PersonObservation, correct_back_view, mirrored
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+from conftest import REAL_DIR as REAL, requires_real
 
 
 def _observation(rng, facing_camera: bool, side: bool = False) -> PersonObservation:
@@ -49,10 +47,10 @@ def test_no_face_decides_only_when_the_nose_claims_the_camera_and_the_body_faces
     assert not correct_back_view(blank, hidden).left_right_corrected
 
 
-@pytest.mark.skipif(not (REAL / "ryota.png").is_file(), reason="shared real photos absent")
+@requires_real("ryota.png")
 def test_front_photo_is_kept():
     from garverse.io.image import load_image
-    from garverse.recon.person import run_pose
+    from garverse.vision.person import run_pose
 
     rgb = load_image(REAL / "ryota.png").rgb
     obs = run_pose(rgb)
@@ -63,7 +61,7 @@ def test_rendered_back_view_swap_is_undone():
     """A rendered back view; MediaPipe's reading is put in its swapped form (if it did not swap it
     already): the correction must bring the labels back onto the true keypoints."""
     from garverse.core.camera import PerspectiveCamera
-    from garverse.recon.landmark_calibration import make_view
+    from garverse.train.landmark_calibration import make_view
     from garverse.render.cameras import CameraConfig
 
     r = make_view(81, 11, camera_config=CameraConfig(side_probability=0.0, back_probability=1.0),

@@ -32,7 +32,7 @@ def test_zero_pose_reproduces_rest_mesh_for_any_shape(body):
 def test_posed_vertices_match_anny_own_forward(body):
     p = _params(body)
     s = body.forward(p)
-    rest = body._rest_model(p.phenotypes)
+    rest = body.rest_model(p.phenotypes)
     delta = body.pose_to_delta_transforms(p, rest["rest_bone_poses"])
     ref = body.model(pose_parameters=delta, phenotype_kwargs=p.phenotypes)["vertices"]
     assert torch.allclose(s.vertices_posed, ref, atol=1e-5)

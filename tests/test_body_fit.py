@@ -70,13 +70,13 @@ def test_partial_view_reports_unseen(body, synthetic):
 
 
 def test_min_rotation_takes_a_to_b_without_twist():
-    from garverse.body.fit import _min_rotation
+    from garverse.body.fit import min_rotation
 
     rng = np.random.default_rng(2)
     for a, b in [rng.normal(size=(2, 3)), (np.array([0, 0, 1.0]), np.array([0, 0, -1.0])),
                  (np.array([1.0, 0, 0]), np.array([1.0, 0, 0]))]:
         a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
-        r = _min_rotation(a, b)
+        r = min_rotation(a, b)
         np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
         assert np.linalg.det(r) == pytest.approx(1.0)
         np.testing.assert_allclose(r @ a, b, atol=1e-12)

@@ -48,3 +48,35 @@ def test_push_out_is_identity_when_nothing_inside(sphere, rng):
     p = 1.2 * d / np.linalg.norm(d, axis=1, keepdims=True)
     assert np.array_equal(push_out_of_body(p, v, f, 0.004), p)
     assert push_out_of_body(np.zeros((0, 3)), v, f, 0.004).shape == (0, 3)
+
+
+def _unit_cube():
+    c = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    return np.asarray(c.vertices, dtype=np.float64), np.asarray(c.faces, dtype=np.int64)
+
+
+def test_clearance_push_near_a_corner_is_hand_computed_and_continuous():
+    """Beside a corner the closest body point is the corner vertex itself, shared by several faces.
+    The push goes along the distance gradient (p - c)/|p - c|, so it does not depend on which of those
+    faces the closest-point query returns: round-off-sized changes of p give round-off-sized changes
+    of the result (pushing along a face normal gave margin * |n1 - n2|, millimetres)."""
+    v, f = _unit_cube()
+    corner = np.array([0.5, 0.5, 0.5])
+    clearance = 0.004
+    d = np.array([1.0, 1.0, 1.0]) / np.sqrt(3.0)
+    p = corner + 0.001 * d
+    out = push_out_of_body(p[None], v, f, clearance, max_rounds=1, clearance=clearance)[0]
+    np.testing.assert_allclose(out, corner + clearance * d, atol=1e-12)
+    rng = np.random.default_rng(0)
+    jitters = 1e-10 * rng.normal(size=(32, 3))
+    moved = push_out_of_body(p + jitters, v, f, clearance, max_rounds=1, clearance=clearance)
+    assert np.abs(moved - out).max() < 1e-8
+
+
+def test_push_out_of_an_edge_region_moves_along_the_gradient():
+    """Inside a cube near an edge, the nearest surface point lies on one face (closer than the edge):
+    the point moves straight out through that face, to the face plus the margin."""
+    v, f = _unit_cube()
+    p = np.array([[0.49, 0.45, 0.0]])  # 1 cm inside the +X face, 5 cm from the +Y face
+    out = push_out_of_body(p, v, f, 0.01)
+    np.testing.assert_allclose(out[0], [0.51, 0.45, 0.0], atol=1e-12)

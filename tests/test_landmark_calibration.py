@@ -8,15 +8,15 @@ import pytest
 import torch
 
 from garverse.body import reduced_rig
-from garverse.body.fit import FitConfig, _prepared, fit_body, fitting_camera
+from garverse.body.fit import FitConfig, prepared_fit, fit_body, fitting_camera
 from garverse.body.keypoints import K, keypoint_weights, keypoints_from_vertices
 from garverse.body.poses import sample_pose
 from garverse.core.camera import PerspectiveCamera
 from garverse.body.keypoints import COCO17_MIRROR
-from garverse.recon.landmark_calibration import (CalibrationData, fit_landmark_offsets,
-                                                 keypoint_rotation_weights, landmark_offset_residuals,
-                                                 load_landmark_offsets, make_view, project,
-                                                 save_offsets, torso_size_px)
+from garverse.body.landmark_offsets import (CalibrationData, fit_landmark_offsets, keypoint_rotation_weights,
+                                            landmark_offset_residuals, load_landmark_offsets, project, save_offsets,
+                                            torso_size_px)
+from garverse.train.landmark_calibration import make_view
 
 UNSEEN = [K["left_small_toe"], K["right_small_toe"]]
 
@@ -26,7 +26,7 @@ def _posed(body, rng, kind=None, only_fitted_bones=False):
     params.pose_rotvec[0] = torch.from_numpy(sample_pose(rng, body, kind))
     if only_fitted_bones:  # what the fit's reduced rig can move
         keep = torch.zeros(body.num_bones, dtype=torch.bool)
-        keep[list(_prepared(body).rig.bone_indices)] = True
+        keep[list(prepared_fit(body).rig.bone_indices)] = True
         params.pose_rotvec[0, ~keep] = 0.0
     with torch.no_grad():
         st = body.forward(params)
@@ -50,7 +50,7 @@ def test_offset_model_is_the_regressor_on_shifted_rest_vertices(body):
         posed = (blended[:, :3, :3] @ x[:, :, None])[..., 0] + blended[:, :3, 3]
         np.testing.assert_allclose((kw[k] @ posed).numpy(), model[k], atol=1e-5)
     # the reduced rig of the fit, moments shifted by s_kf o_k
-    prep = _prepared(body)
+    prep = prepared_fit(body)
     rig = prep.rig
     local = params.pose_rotvec[:, list(rig.bone_indices)]
     r, tr = reduced_rig.bone_transforms(rig, prep.mean_frames, local, params.translation)
@@ -145,12 +145,20 @@ def test_mirror_table_swaps_left_and_right():
 
 
 def test_make_view_record():
-    """One rendered calibration view: a usable record, or a documented reason it is not."""
+    """A rendered calibration view of a clearly visible person (seed 7, view 0: a front-facing
+    person in trousers; MediaPipe reads all 17 COCO keypoints): usable, its record consistent with its
+    camera, and MediaPipe's landmarks near the true keypoints (median 0.033 torso measured; a view
+    where the detector found someone else or swapped sides would be far off)."""
     r = make_view(seed=7, index=0, image_size=256)
-    assert r["status"] in ("ok", "no_person", "other_person", "left_right_swapped")
+    assert r["status"] == "ok"
     assert r["keypoints_world"].shape == (23, 3) and r["keypoint_rotations"].shape == (23, 3, 3)
     # the rotations are blends of rotations: close to orthonormal for keypoints on one bone
     nose = r["keypoint_rotations"][K["nose"]]
     np.testing.assert_allclose(nose @ nose.T, np.eye(3), atol=0.05)
-    if r["status"] == "ok":
-        assert r["landmarks_uv"].shape == (23, 2) and r["torso_px"] > 10
+    true_uv = project(r["keypoints_world"][None], r["world_to_camera"][None], r["intrinsics"][None])[0]
+    assert r["torso_px"] == pytest.approx(float(torso_size_px(true_uv[:17])))
+    assert r["landmarks_uv"].shape == (23, 2) and r["torso_px"] > 30
+    seen = r["visibility"][:17] >= 0.5
+    assert seen.sum() >= 12
+    err = np.linalg.norm(r["landmarks_uv"][:17] - true_uv[:17], axis=1)[seen] / r["torso_px"]
+    assert np.median(err) < 0.1

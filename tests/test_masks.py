@@ -4,7 +4,10 @@ import numpy as np
 import pytest
 
 from garverse.body.keypoints import K
-from garverse.recon.masks import LABELS, garment_masks, mask_iou, masks_from_labels
+
+from conftest import real_photo
+from garverse.geometry.iou import mask_iou
+from garverse.vision.masks import LABELS, garment_masks, masks_from_labels
 
 
 def test_mask_iou_hand_computed():
@@ -91,17 +94,13 @@ def test_waist_up_view_finds_upper_and_reports_lower_unseen():
 def test_masks_do_not_depend_on_what_ran_before():
     """GrabCut's k-means draws from OpenCV's global RNG: the masks must not change with its state
     (unseeded, ryota's moved by 21-100 pixels, the astronaut's by 13,500)."""
-    from pathlib import Path
 
     import cv2
 
     from garverse.io.image import load_image
-    from garverse.recon.person import run_pose
+    from garverse.vision.person import run_pose
 
-    photo = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "ryota.png"
-    if not photo.is_file():
-        pytest.skip("shared real photos absent")
-    rgb = load_image(photo).rgb
+    rgb = load_image(real_photo("ryota.png")).rgb
     obs = run_pose(rgb)
     uv, vis, _ = obs.to_body_keypoints()
     person = obs.mask >= 0.5
@@ -143,7 +142,7 @@ def test_bare_legs_below_a_dress_are_not_garment():
 
 
 def test_colour_overlap_hand_computed():
-    from garverse.recon.masks import colour_overlap
+    from garverse.vision.masks import colour_overlap
 
     a = np.array([[10, 130, 130]] * 4 + [[200, 130, 130]] * 4, float)   # two bins, half each
     b = np.array([[10, 130, 130]] * 8, float)                          # all in the first
@@ -167,7 +166,7 @@ def test_striped_dress_is_one_garment():
 def test_lower_amodal_reaches_the_waist_under_the_top():
     """Trousers run up under the shirt to the waist: the amodal lower mask takes the body's pelvis
     from WAISTBAND_ABOVE_HIPS of the torso above the hips down (not above it)."""
-    from garverse.recon.masks import WAISTBAND_ABOVE_HIPS
+    from garverse.vision.masks import WAISTBAND_ABOVE_HIPS
 
     rgb, person, kp, vis = _synthetic_person()
     torso_body = np.zeros_like(person)

@@ -2,14 +2,14 @@
 
 import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
-pytestmark = pytest.mark.skipif(not (REAL / "ryota.png").is_file(), reason="shared real photos absent")
+from conftest import REAL_DIR as REAL, requires_real
+
+pytestmark = requires_real("ryota.png", "ryota_mask.png")
 
 
 def _ryota():
@@ -19,7 +19,7 @@ def _ryota():
 
 
 def test_landmarks_in_our_conventions():
-    from garverse.recon.person import MP, run_pose
+    from garverse.vision.person import MP, run_pose
 
     rgb = _ryota()
     obs = run_pose(rgb)
@@ -31,13 +31,13 @@ def test_landmarks_in_our_conventions():
     for name in ("nose", "left_hip", "right_knee", "left_ankle"):
         u, v = obs.landmarks_uv[MP[name]]
         assert gt[int(v), int(u)], name
-    from garverse.recon.masks import mask_iou
+    from garverse.geometry.iou import mask_iou
 
     assert mask_iou(obs.mask >= 0.5, gt) > 0.9
 
 
 def test_two_people_side_by_side_found():
-    from garverse.recon.detect import find_people
+    from garverse.vision.detect import find_people
 
     rgb = _ryota()
     two = np.concatenate([rgb, rgb[:, ::-1]], axis=1)
@@ -97,7 +97,7 @@ def test_cli_bad_input_leaves_nothing(tmp_path, kind):
 @pytest.mark.parametrize("pad,flip", [(0.0, True), (0.25, False), (0.25, True)])
 def test_padded_and_mirrored_pose_maps_back(pad, flip):
     """The fallback's transforms undone: the same landmarks, the person's own left and right."""
-    from garverse.recon.person import MP, run_pose, run_pose_transformed
+    from garverse.vision.person import MP, run_pose, run_pose_transformed
 
     rgb = _ryota()
     a, b = run_pose(rgb), run_pose_transformed(rgb, pad, flip)
@@ -107,14 +107,14 @@ def test_padded_and_mirrored_pose_maps_back(pad, flip):
     assert b.landmarks_uv[MP["left_shoulder"], 0] > b.landmarks_uv[MP["right_shoulder"], 0]
     assert b.directions_camera[MP["left_shoulder"], 0] > b.directions_camera[MP["right_shoulder"], 0]
     assert b.mask.shape == rgb.shape[:2]
-    from garverse.recon.masks import mask_iou
+    from garverse.geometry.iou import mask_iou
 
     assert mask_iou(a.mask >= 0.5, b.mask >= 0.5) > 0.9
 
 
 def test_find_people_falls_back_to_transformed_frames(monkeypatch):
-    from garverse.recon import detect
-    from garverse.recon.person import run_pose_transformed
+    from garverse.vision import detect
+    from garverse.vision.person import run_pose_transformed
 
     rgb = _ryota()
     tried = []

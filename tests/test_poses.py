@@ -11,7 +11,7 @@ from garverse.body.poses import (
     POSE_KINDS, JointLimits, PoseFileError, clamp_to_limits, load_poses, sample_pose, sample_poses,
     save_poses,
 )
-from garverse.body.poses import _rest_offsets_deg
+from garverse.body.poses import rest_offsets_deg
 
 SAMPLES_PER_KIND = 12
 
@@ -93,7 +93,7 @@ def test_clamp_to_limits(body):
     a = np.zeros((body.num_bones, 3))
     a[body.bone_index("lowerleg01.L"), 0] = -1.0
     back = lim.to_anatomical(clamp_to_limits(lim.from_anatomical(a), body))
-    rest_knee_deg = _rest_offsets_deg(body)["lowerleg01.L"][0]
+    rest_knee_deg = rest_offsets_deg(body)["lowerleg01.L"][0]
     assert 5.0 < rest_knee_deg < 15.0  # anny's rest knee is slightly bent
     assert back[body.bone_index("lowerleg01.L"), 0] == pytest.approx(-np.deg2rad(5 + rest_knee_deg), abs=1e-6)
 

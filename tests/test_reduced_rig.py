@@ -13,8 +13,11 @@ from garverse.body.keypoints import keypoint_weights
 
 from conftest import ATOL_F32, ATOL_F64
 
-#: float32 world coordinates of a ~1.8 m body after a chain of ~7 products.
-ATOL_POSED_M = 2e-5
+#: float32 world coordinates of a ~1.8 m body up to ~3 m from the origin, after a chain of ~7
+#: products and 13.7k-term sums (keypoint moments): round-off depends on the CPU's kernels
+#: (4.1e-5 m measured on an AMD EPYC, 2e-5 m on an Intel Xeon). The exact identity is checked in
+#: float64, where the bound is round-off of float64.
+ATOL_POSED_M = {torch.float32: 1e-4, torch.float64: 1e-9}
 
 
 @pytest.fixture(scope="module")
@@ -22,18 +25,22 @@ def rig(body):
     return rr.reduce_rig(body, FIT_BONES)
 
 
-@pytest.fixture(scope="module")
-def random_bodies(body, rig):
+def _random_bodies(body, rig):
     gen = torch.Generator().manual_seed(3)
     params = body.default_params(2)
-    params.phenotypes = torch.rand(2, 6, generator=gen)
-    params.translation = torch.randn(2, 3, generator=gen)
+    params.phenotypes = torch.rand(2, 6, generator=gen, dtype=body.dtype)
+    params.translation = torch.randn(2, 3, generator=gen, dtype=body.dtype)
     idx = list(rig.bone_indices)
-    params.pose_rotvec[:, idx] = 0.6 * torch.randn(2, len(idx), 3, generator=gen)
+    params.pose_rotvec[:, idx] = 0.6 * torch.randn(2, len(idx), 3, generator=gen, dtype=body.dtype)
     with torch.no_grad():
         state = body.forward(params)
-        rest = body._rest_model(params.phenotypes)
+        rest = body.rest_model(params.phenotypes)
     return params, state, rest
+
+
+@pytest.fixture(scope="module")
+def random_bodies(body, rig):
+    return _random_bodies(body, rig)
 
 
 def test_collapsed_weights(body, rig):
@@ -47,23 +54,27 @@ def test_collapsed_weights(body, rig):
     assert rig.weights[v, f] >= body.skin_weights[v, toe] - ATOL_F32
 
 
-def test_matches_anny_forward(body, rig, random_bodies):
-    params, state, rest = random_bodies
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_matches_anny_forward(body, body64, dtype):
+    body = body if dtype == torch.float32 else body64
+    rig = rr.reduce_rig(body, FIT_BONES)
+    params, state, rest = _random_bodies(body, rig)
+    atol = ATOL_POSED_M[dtype]
     frames = rr.rest_frames(rig, rest["rest_bone_poses"])
     rot, trans = rr.bone_transforms(rig, frames, params.pose_rotvec[:, list(rig.bone_indices)],
                                     params.translation)
     v = rr.skin(rest["rest_vertices"], rig.weights, rot, trans)
-    torch.testing.assert_close(v, state.vertices_posed, atol=ATOL_POSED_M, rtol=0)
+    torch.testing.assert_close(v, state.vertices_posed, atol=atol, rtol=0)
     kw = keypoint_weights(body)
     m, s = rr.keypoint_moments(rr.keypoint_skin_weights(kw, rig.weights), rest["rest_vertices"])
     kp = rr.keypoints_from_moments(m, s, rot, trans)
-    torch.testing.assert_close(kp, torch.einsum("kv,bvd->bkd", kw, state.vertices_posed),
-                               atol=ATOL_POSED_M, rtol=0)
+    torch.testing.assert_close(kp, torch.einsum("kv,bvd->bkd", kw, state.vertices_posed), atol=atol, rtol=0)
     # batch == per sample
     rot1, trans1 = rr.bone_transforms(rig, rr.rest_frames(rig, rest["rest_bone_poses"][1:]),
                                       params.pose_rotvec[1:, list(rig.bone_indices)], params.translation[1:])
-    torch.testing.assert_close(rot1[0], rot[1], atol=ATOL_F32, rtol=0)
-    torch.testing.assert_close(trans1[0], trans[1], atol=ATOL_F32, rtol=0)
+    tol = ATOL_F32 if dtype == torch.float32 else ATOL_F64
+    torch.testing.assert_close(rot1[0], rot[1], atol=tol, rtol=0)
+    torch.testing.assert_close(trans1[0], trans[1], atol=tol, rtol=0)
 
 
 def test_zero_pose_is_rest_plus_translation(body, rig, random_bodies):

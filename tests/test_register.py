@@ -9,9 +9,10 @@ import pytest
 from garverse.core.garment import GarmentTemplate
 from garverse.core.mesh import TriMesh
 from garverse.evaluate.fixtures import skirt_template
-from garverse.evaluate.protocol import TargetSpec, run_protocol
-from garverse.register import (REGISTRATION_PRESETS, BoundaryTarget, NicpConfig, RegistrationConfig,
-                               RegistrationInputError, fit_strip, nicp, register_garment, rim_curve_from_band,
+from garverse.register.protocol import TargetSpec, run_protocol
+from garverse.core.categories import CATEGORIES
+from garverse.register import (BoundaryTarget, NicpConfig, RegistrationConfig, RegistrationInputError, fit_strip,
+                               nicp, register_garment, registration_config, rim_curve_from_band,
                                similarity_from_correspondences)
 
 ROWS, COLS = 16, 40
@@ -66,8 +67,8 @@ def test_nicp_recovers_known_affine_and_keeps_frame(coarse):
 
 
 def test_register_preserves_topology_and_improves(coarse, gt):
-    from garverse.evaluate.metrics import surface_metrics
-    from garverse.evaluate.protocol import implicit_like_target
+    from garverse.geometry.metrics import surface_metrics
+    from garverse.register.protocol import implicit_like_target
 
     target = implicit_like_target(gt, TargetSpec(voxel_size_m=0.008))
     res = register_garment(coarse, target, _targets(coarse, gt), FAST)
@@ -92,7 +93,7 @@ def test_protocol_bars_noise_free(coarse, gt, kind):
 
 
 def test_register_deterministic(coarse, gt):
-    from garverse.evaluate.protocol import implicit_like_target
+    from garverse.register.protocol import implicit_like_target
 
     target = implicit_like_target(gt, TargetSpec(voxel_size_m=0.01))
     cfg = dataclasses.replace(FAST, nicp=dataclasses.replace(FAST.nicp, stages=FAST.nicp.stages[:2]))
@@ -101,11 +102,11 @@ def test_register_deterministic(coarse, gt):
     np.testing.assert_array_equal(r1.mesh.vertices, r2.mesh.vertices)
 
 
-@pytest.mark.parametrize("category", sorted(REGISTRATION_PRESETS))
+@pytest.mark.parametrize("category", CATEGORIES)
 def test_presets_smoke(category):
     small = skirt_template(8, 16)
     gt_small = skirt_template(8, 16, **GT_SHAPE).mesh
-    base = REGISTRATION_PRESETS[category]
+    base = registration_config(category)
     cfg = dataclasses.replace(
         base, boundary=dataclasses.replace(base.boundary, num_iterations=5),
         nicp=dataclasses.replace(base.nicp, polish_iterations=2,

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from garverse.evaluate.fixtures import skirt_template, sphere_mesh
+from garverse.evaluate.fixtures import mobius_strip, skirt_template, sphere_mesh
 from garverse.io.mesh_io import read_mesh, write_mesh
 
 
@@ -121,3 +121,38 @@ def test_evaluate_cli_files_and_dirs(tmp_path, capsys):
     (tmp_path / "gt" / "c.ply").write_bytes((tmp_path / "gt" / "a.ply").read_bytes())
     with pytest.raises(ValueError, match="no prediction"):
         evaluate.run(_parse(evaluate, ["evaluate", str(tmp_path / "pred"), str(tmp_path / "gt")]))
+
+
+def test_evaluate_cli_reports_unavailable_metric_and_keeps_the_others(tmp_path, capsys):
+    # a Möbius strip cannot be capped into a closed, consistently wound surface: its volume IoU is
+    # unavailable, everything else is still reported and the command succeeds
+    from garverse.cli import evaluate
+
+    for sub in ("pred", "gt"):
+        (tmp_path / sub).mkdir()
+    strip = mobius_strip()
+    write_mesh(tmp_path / "pred" / "strip.ply", strip.with_vertices(strip.vertices + [0.0, 0.0, 0.003]))
+    write_mesh(tmp_path / "gt" / "strip.ply", strip)
+    write_mesh(tmp_path / "pred" / "ball.ply", sphere_mesh(0.3, 2))
+    write_mesh(tmp_path / "gt" / "ball.ply", sphere_mesh(0.3, 2))
+    write_mesh(tmp_path / "template.ply", strip)
+    args = _parse(evaluate, ["evaluate", str(tmp_path / "pred"), str(tmp_path / "gt"), "--out", str(tmp_path / "m"),
+                             "--num-samples", "5000", "--num-volume-samples", "20000"])
+    assert evaluate.run(args) == 0
+    data = json.loads((tmp_path / "m" / "metrics.json").read_text())
+    item = data["items"]["strip"]
+    assert item["volume_iou"] is None and "occurs twice" in item["unavailable"]["volume_iou"]
+    assert 0 < item["chamfer_mm"] <= 3.0 + 1e-3 and item["vertex_pred_to_gt_max_mm"] == pytest.approx(3.0, abs=1e-2)
+    assert data["items"]["ball"]["volume_iou"] == 1.0
+    assert data["mean"]["volume_iou"] == 1.0 and data["num_available"]["volume_iou"] == 1
+    assert data["num_available"]["chamfer_mm"] == 2
+    out = capsys.readouterr().out
+    assert "n/a" in out and "volume_iou on 1 of 2 items (strip)" in out
+    assert "flipped_face_fraction on 2 of 2 items" in out  # no --template
+    # with a template of the strip's topology the flipped-face fraction is computed for it
+    args = _parse(evaluate, ["evaluate", str(tmp_path / "pred" / "strip.ply"), str(tmp_path / "gt" / "strip.ply"),
+                             "--template", str(tmp_path / "template.ply"), "--out", str(tmp_path / "m1"),
+                             "--num-samples", "2000", "--num-volume-samples", "2000"])
+    assert evaluate.run(args) == 0
+    one = json.loads((tmp_path / "m1" / "metrics.json").read_text())["items"]["strip"]
+    assert one["flipped_face_fraction"] == 0.0 and set(one["unavailable"]) == {"volume_iou"}

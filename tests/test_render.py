@@ -48,15 +48,16 @@ def _max_inset(mesh: TriMesh, centre, radius) -> float:
     return float(radius - np.linalg.norm(c - np.asarray(centre), axis=1).min())
 
 
-def _analytic_sphere_hits(camera, centre, radius):
-    """Per-pixel (hit mask, depth, outward normal) of the exact sphere, rays through pixel centres."""
+def _analytic_sphere_hits(camera, centre, radius, far=False):
+    """Per-pixel (hit mask, depth, outward normal) of the exact sphere's near (or far) intersection,
+    rays through pixel centres."""
     d = pixel_rays_camera(camera)
     c = np.asarray(centre, dtype=np.float64)
     b = d @ c
     dd = np.einsum("...i,...i->...", d, d)
     disc = b * b - dd * (c @ c - radius**2)
     hit = disc >= 0
-    t = (b - np.sqrt(np.clip(disc, 0, None))) / dd
+    t = (b + (1.0 if far else -1.0) * np.sqrt(np.clip(disc, 0, None))) / dd
     n = (d * t[..., None] - c) / radius
     return hit, np.where(hit, t, 0.0), n
 
@@ -143,11 +144,7 @@ def test_open_hemisphere_backfaces_flipped(backend):
     assert fg.sum() > 1000 and np.all(g.is_backface == fg)
     # Flipped normals point toward the camera; on the bowl's inside that is minus the outward normal
     # at the far intersection of the ray.
-    d = pixel_rays_camera(cam)
-    b = d @ np.array([0, 0, SPHERE_DISTANCE])
-    dd = np.einsum("...i,...i->...", d, d)
-    t_far = (b + np.sqrt(np.clip(b * b - dd * (SPHERE_DISTANCE**2 - SPHERE_RADIUS**2), 0, None))) / dd
-    n_far = (d * t_far[..., None] - np.array([0, 0, SPHERE_DISTANCE])) / SPHERE_RADIUS
+    _, _, n_far = _analytic_sphere_hits(cam, (0.0, 0.0, SPHERE_DISTANCE), SPHERE_RADIUS, far=True)
     inner = fg & hit & (n_far[..., 2] > 0.3)
     assert _angle_deg(g.normals_camera[inner], -n_far[inner]).max() < NORMAL_TOL_DEG
     assert np.all(g.normals_camera[fg][:, 2] < 0)
@@ -219,3 +216,88 @@ def test_forked_child_fails_loudly_or_falls_back():
         gl = pool.apply_async(_render_in_child, ("gl",)).get(timeout=120)
     assert gl == "ForkedEGLError"
     assert auto == expected
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_sphere_back_layer_is_the_far_intersection(backend):
+    """The farthest layer of a closed sphere: the analytic far ray-sphere intersection, normals
+    pointing away from the camera, deeper than the front layer on every pixel, same coverage."""
+    cam = _axis_camera()
+    centre = (0.0, 0.0, SPHERE_DISTANCE)
+    sphere = _sphere()
+    front = render_gbuffer([LabelledMesh(sphere, 2)], cam, "smooth", backend)
+    back = render_gbuffer([LabelledMesh(sphere, 2)], cam, "smooth", backend, layer="farthest")
+    hit, depth_ref, n_ref = _analytic_sphere_hits(cam, centre, SPHERE_RADIUS, far=True)
+    mask = back.is_foreground
+    # Same rays: a closed surface is met twice wherever it is met at all.
+    assert np.array_equal(mask, front.is_foreground)
+    assert np.all(back.depth[mask] > front.depth[mask]) and np.all(back.depth[~mask] == 0)
+    centre_px = (int(cam.cy), int(cam.cx))  # the optical axis: far point at d + r
+    inset = _max_inset(sphere, centre, SPHERE_RADIUS)
+    assert abs(back.depth[centre_px] - (SPHERE_DISTANCE + SPHERE_RADIUS)) < DEPTH_TOL_M + inset
+    inner = mask & hit & (n_ref[..., 2] > 0.3)
+    rays = pixel_rays_camera(cam)[inner]
+    cos_incidence = np.abs(np.einsum("ij,ij->i", n_ref[inner], rays)) / np.linalg.norm(rays, axis=1)
+    err = np.abs(back.depth[inner] - depth_ref[inner])
+    assert inner.sum() > 0.8 * mask.sum() and np.all(err < DEPTH_TOL_M + inset / cos_incidence)
+    # The faceted surface is inside the sphere: its far side is never beyond the true one.
+    assert np.all(back.depth[inner] < depth_ref[inner] + DEPTH_TOL_M)
+    # Outward normals of the far side, i.e. pointing away from the camera; none is a back face.
+    assert _angle_deg(back.normals_camera[inner], n_ref[inner]).max() < NORMAL_TOL_DEG
+    assert np.all(back.normals_camera[inner][:, 2] > 0)
+    assert np.abs(np.linalg.norm(back.normals_camera[mask], axis=-1) - 1.0).max() < UNIT_TOL
+    assert not back.is_backface.any()
+    assert np.all(back.mesh_index[mask] == 0) and np.all(back.labels[mask] == 2)
+    # The two layers see different faces (front and back halves of the sphere).
+    fz = sphere.vertices[sphere.faces].mean(axis=1)[:, 2]
+    assert np.all(fz[back.face_index[inner]] > SPHERE_DISTANCE)
+    assert np.all(fz[front.face_index[inner]] < SPHERE_DISTANCE)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_back_layer_of_single_sheet_and_flat_normals(backend):
+    """Where a ray meets one sheet (the bowl of a far hemisphere) both layers hold it, with opposite
+    normals; flat back-layer normals never face the camera (n . ray >= 0)."""
+    cam = _axis_camera()
+    sphere = _sphere()
+    far_half = TriMesh(sphere.vertices, sphere.faces[sphere.vertices[sphere.faces].mean(axis=1)[:, 2] > SPHERE_DISTANCE])
+    front = render_gbuffer([LabelledMesh(far_half, 2)], cam, "flat", backend)
+    back = render_gbuffer([LabelledMesh(far_half, 2)], cam, "flat", backend, layer="farthest")
+    fg = front.is_foreground
+    assert fg.sum() > 1000 and np.array_equal(back.is_foreground, fg)
+    same = fg & (front.face_index == back.face_index)
+    assert same.mean() / fg.mean() > 0.99
+    np.testing.assert_allclose(back.depth[same], front.depth[same], atol=CROSS_DEPTH_TOL_M)
+    np.testing.assert_allclose(back.normals_camera[same], -front.normals_camera[same], atol=1e-6)
+    # From the camera we see the bowl's inside (back faces); from behind, its outside.
+    assert np.all(front.is_backface[fg]) and not back.is_backface.any()
+    rays = pixel_rays_camera(cam)
+    assert np.all(np.einsum("ij,ij->i", back.normals_camera[fg], rays[fg]) >= 0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_back_layer_of_open_tube_is_its_far_wall(backend):
+    """An open tube (a garment without caps) seen across its axis: the back layer is the far wall
+    at depth d + sqrt(R^2 - x^2) along the central row, its outside seen from behind."""
+    radius, dist = 0.3, 2.0
+    t = trimesh.creation.cylinder(radius=radius, height=0.8, sections=256)
+    keep = np.abs(t.face_normals[:, 2]) < 0.5
+    # World = camera frame; the tube's axis along camera y (image vertical), centre at depth dist.
+    rot = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+    tube = TriMesh(np.asarray(t.vertices) @ rot.T + [0.0, 0.0, dist], np.asarray(t.faces)[keep])
+    cam = _axis_camera()
+    back = render_gbuffer([LabelledMesh(tube, 2)], cam, "smooth", backend, layer="farthest")
+    front = render_gbuffer([LabelledMesh(tube, 2)], cam, "smooth", backend)
+    row = int(cam.cy)
+    x = (np.arange(cam.width) + 0.5 - cam.cx) / cam.fx  # ray x at z = 1
+    # Ray (x, 0, 1) s meets x^2 + (z - dist)^2 = R^2 at s = (dist +- sqrt(dist^2 - (1 + x^2)(dist^2 - R^2))) / (1 + x^2).
+    disc = dist**2 - (1 + x**2) * (dist**2 - radius**2)
+    cols = np.nonzero(disc > 0.05 * radius**2)[0]
+    s_far = (dist + np.sqrt(disc[cols])) / (1 + x[cols] ** 2)
+    s_near = (dist - np.sqrt(disc[cols])) / (1 + x[cols] ** 2)
+    chord_sag = radius * (1 - np.cos(np.pi / 256))  # polygon inset of a 256-gon
+    assert len(cols) > 20
+    assert np.all(np.abs(back.depth[row, cols] - s_far) < chord_sag / 0.2 + DEPTH_TOL_M)
+    assert np.all(np.abs(front.depth[row, cols] - s_near) < chord_sag / 0.2 + DEPTH_TOL_M)
+    assert np.all(back.normals_camera[row, cols, 2] > 0) and not back.is_backface[row, cols].any()
+    assert not front.is_backface[row, cols].any()

@@ -14,8 +14,11 @@ from garverse.render.appearance import (AppearanceConfig, render_colour_image, s
 from garverse.render.cameras import CameraConfig, frame_camera, sample_camera
 from garverse.render.preview import contact_sheet, labels_to_rgb, render_mesh_thumbnail, save_png
 from garverse.render.rasterizer import gl_available, render_gbuffer
-from garverse.render.views import (RENDER_SET_FILES, RenderConfig, normals_to_rgb8, render_sample,
-                                   rgb8_to_normals, save_render_set, scene_meshes)
+from garverse.io.layout import RENDER_SET_FILES
+from garverse.io.records import RecordReadError
+from garverse.io.render_view import NPZ_ARRAYS, read_render_view
+from garverse.render.views import (RenderConfig, normals_to_rgb8, render_sample, rgb8_to_normals,
+                                   save_render_set, scene_meshes)
 
 #: Tolerances, named once.
 FILL_TOL = 1e-3                 # achieved vs requested frame fill (bisection converges far below)
@@ -58,6 +61,15 @@ def test_render_set_masks_and_labels():
     # Where the garment is visible, the full render and the garment-alone render see the same face.
     vis = rs.mask_visible
     assert np.array_equal(rs.full.face_index[vis], rs.garment.face_index[vis])
+    # The back layer covers exactly the amodal mask, never in front of the front layer, and is
+    # strictly behind it where the ray crosses both walls of the skirt tube (its middle rows).
+    amodal = rs.mask_amodal
+    assert np.array_equal(rs.garment_back.is_foreground, amodal)
+    assert np.all(rs.garment_back.depth[amodal] >= rs.garment.depth[amodal])
+    two_walls = amodal & (rs.garment_back.face_index != rs.garment.face_index)
+    assert two_walls.sum() > 0.5 * amodal.sum()
+    assert np.all(rs.garment_back.depth[two_walls] > rs.garment.depth[two_walls])
+    assert np.median(rs.normals_garment_back_camera[two_walls][:, 2]) > 0.5
 
 
 def test_occluding_other_garment_reduces_visible_only():
@@ -138,16 +150,18 @@ def test_save_render_set_round_trip(tmp_path):
     body, skirt, top = _figure()
     rs = render_sample(skirt, body, [top], _camera(), np.random.default_rng(1))
     files = save_render_set(tmp_path / "s0", rs)
-    assert set(files) == set(RENDER_SET_FILES)
+    assert files == RENDER_SET_FILES.as_dict()
     d = tmp_path / "s0"
-    assert sorted(p.name for p in d.iterdir()) == sorted(RENDER_SET_FILES.values())  # no temp files
+    assert sorted(p.name for p in d.iterdir()) == sorted(files.values())  # no temp files
     meta = json.loads((d / "render.json").read_text())
     cam = PerspectiveCamera.from_dict(meta["camera"])
     assert np.array_equal(cam.world_to_camera, rs.camera.world_to_camera) and cam.fx == rs.camera.fx
     assert meta["appearance"] == json.loads(json.dumps(rs.appearance))
     arrays = np.load(d / "maps.npz")
     assert np.array_equal(arrays["depth"], rs.full.depth)
-    assert np.array_equal(arrays["normals_garment"], rs.normals_garment_camera)
+    assert np.array_equal(arrays["normals_garment_front"], rs.normals_garment_camera)
+    assert np.array_equal(arrays["normals_garment_back"], rs.normals_garment_back_camera)
+    assert np.array_equal(arrays["depth_garment_back"], rs.garment_back.depth)
     assert np.array_equal(np.asarray(Image.open(d / "image.png")), rs.image)
     assert np.array_equal(np.asarray(Image.open(d / "labels.png")), rs.full.labels.astype(np.uint8))
     assert np.array_equal(np.asarray(Image.open(d / "mask_visible.png")) > 0, rs.mask_visible)
@@ -247,3 +261,71 @@ def test_background_photos_show_no_people(rng):
     cfg = AppearanceConfig(background_weights=(("image", 1.0),))
     names = {sample_appearance(rng, [2, 1], cfg)["background"]["image"] for _ in range(300)}
     assert names == set(BACKGROUND_PHOTO_NAMES + GREY_TEXTURE_NAMES)
+
+
+def _assert_view_matches(view, rs):
+    """A read-back RenderView equals the RenderSet it was written from (floats bit-exact)."""
+    assert np.array_equal(view.camera.world_to_camera, rs.camera.world_to_camera)
+    assert (view.camera.fx, view.camera.cy, view.size) == (rs.camera.fx, rs.camera.cy, (rs.camera.width, rs.camera.height))
+    pairs = {"image": rs.image, "depth": rs.full.depth, "normals_full": rs.full.normals_camera,
+             "is_backface": rs.full.is_backface, "labels": rs.full.labels, "face_index": rs.full.face_index,
+             "mesh_index": rs.full.mesh_index, "mask_visible": rs.mask_visible, "mask_amodal": rs.mask_amodal,
+             "depth_garment_front": rs.garment.depth, "normals_garment_front": rs.garment.normals_camera,
+             "is_backface_garment_front": rs.garment.is_backface,
+             "depth_garment_back": rs.garment_back.depth, "normals_garment_back": rs.garment_back.normals_camera,
+             "is_backface_garment_back": rs.garment_back.is_backface}
+    for name, ref in pairs.items():
+        got = getattr(view, name)
+        assert got.shape == ref.shape and np.array_equal(got, ref), name
+    assert view.appearance == json.loads(json.dumps(rs.appearance))
+    assert view.label_legend == {"background": 0, "body": 1, "target_garment": 2, "other_garments_from": 3}
+
+
+@pytest.mark.parametrize("size", [256, 512])
+def test_render_view_round_trip_at_training_sizes(tmp_path, size):
+    """The learned stages' resolutions: render, save, read back, compare every map."""
+    body, skirt, top = _figure()
+    rs = render_sample(skirt, body, [top], _camera(size=size), np.random.default_rng(4),
+                       RenderConfig(appearance=AppearanceConfig(supersample=1)))
+    assert rs.garment_back.depth.shape == (size, size)
+    save_render_set(tmp_path / "v", rs)
+    view = read_render_view(tmp_path / "v")
+    _assert_view_matches(view, rs)
+    # The back-normal PNG decodes to the saved float map (8-bit quantisation).
+    png = np.asarray(Image.open(tmp_path / "v" / RENDER_SET_FILES.normals_garment_back))
+    m = view.mask_amodal
+    assert np.array_equal(png.any(axis=-1), m)
+    assert np.abs(rgb8_to_normals(png)[m] - view.normals_garment_back[m]).max() < 2 * NORMAL_PNG_TOL
+
+
+def test_read_render_view_names_bad_files(tmp_path):
+    body, skirt, _ = _figure()
+    rs = render_sample(skirt, body, [], _camera(size=48), np.random.default_rng(0),
+                       RenderConfig(appearance=AppearanceConfig(supersample=1)))
+    d = tmp_path / "v"
+    save_render_set(d, rs)
+    f = RENDER_SET_FILES
+    (d / f.mask_amodal).unlink()
+    with pytest.raises(RecordReadError, match="mask_amodal.png: file missing"):
+        read_render_view(d)
+    save_render_set(d, rs)
+    (d / f.arrays).write_bytes((d / f.arrays).read_bytes()[:200])
+    with pytest.raises(RecordReadError, match="maps.npz: corrupt"):
+        read_render_view(d)
+    save_render_set(d, rs)
+    with np.load(d / f.arrays) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["depth_garment_back"] = arrays["depth_garment_back"][:-1]
+    np.savez(d / f.arrays, **arrays)
+    with pytest.raises(RecordReadError, match="maps.npz: depth_garment_back is float32 \\(47, 48\\)"):
+        read_render_view(d)
+    save_render_set(d, rs)
+    meta = json.loads((d / f.meta).read_text())
+    meta["schema_version"] = 1
+    (d / f.meta).write_text(json.dumps(meta))
+    with pytest.raises(RecordReadError, match="render.json: render-set schema 1"):
+        read_render_view(d)
+    (d / f.meta).write_text("{")
+    with pytest.raises(RecordReadError, match="render.json: corrupt"):
+        read_render_view(d)
+    assert set(NPZ_ARRAYS) <= set(arrays)

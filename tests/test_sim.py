@@ -8,13 +8,15 @@ import numpy as np
 import pytest
 
 pytest.importorskip("newton")
+#: The first simulation compiles warp's kernels (~35 s without a kernel cache).
+pytestmark = pytest.mark.slow
 trimesh = pytest.importorskip("trimesh")
 
 from garverse.core.mesh import TriMesh  # noqa: E402
 from garverse.geometry.collision import count_inside  # noqa: E402
 from garverse.sim import api  # noqa: E402
 from garverse.sim.cloth import flatten_triangles, smooth_noise  # noqa: E402
-from garverse.sim.config import PRESETS, TEST, SimConfig, Wind  # noqa: E402
+from garverse.sim.config import BASE, PRESETS, TEST, Wind  # noqa: E402
 
 #: Distances [m]: the contact radius keeps cloth ~4 mm off the collider; a coarse icosphere's
 #: faces lie up to ~1.5 % of the radius inside the ideal sphere.
@@ -80,10 +82,26 @@ def cloth_on_sphere(sphere):
 
 
 # ------------------------------------------------------------------------------------ pure helpers
-def test_presets_are_configs():
+def test_presets_share_the_physics_and_differ_in_time_stepping():
+    """Presets derive from BASE: the same cloth and contact physics, other frame / solver budgets."""
+    physics = ("solver", "material", "contact_radius_m", "contact_stiffness", "gravity_m_s2", "push_out_margin_m")
     for name, cfg in PRESETS.items():
-        assert isinstance(cfg, SimConfig), name
-        assert cfg.solver in ("style3d", "vbd")
+        for f in physics:
+            assert getattr(cfg, f) == getattr(BASE, f), (name, f)
+    steps = {n: c.max_frames * c.substeps * c.iterations for n, c in PRESETS.items()}
+    assert steps["test"] < min(v for n, v in steps.items() if n != "test")
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_drapes(name, sphere):
+    """Smoke run of each preset's solver settings (two frames): finite, nothing inside the body,
+    and the cloth moved (gravity acted)."""
+    cfg = replace(PRESETS[name], max_frames=2, min_frames=1, rest_speed_m_s=0.0)
+    cloth = grid_cloth(6, 0.2, 0.26)
+    res = api.drape(cloth, *sphere, None, cfg, seed=0)
+    assert res.vertices.shape == cloth.vertices.shape and np.isfinite(res.vertices).all()
+    assert count_inside(res.vertices, *sphere) == 0
+    assert res.vertices[:, 2].mean() < cloth.vertices[:, 2].mean()
 
 
 def test_flatten_triangles_keeps_edge_lengths(rng):

@@ -7,7 +7,7 @@ from garverse.garment.bodyfit import body_context, mean_body_context
 from garverse.garment.pca import GarmentPCA, fit_pca, reconstruction_error_mm
 from garverse.garment.skinning import inverse_distance_weights, transfer_skinning
 from garverse.garment.templates import get_template
-from garverse.synth import compose
+from garverse.garment import compose
 
 
 def _random_bone_transforms(rng, j):

@@ -11,15 +11,21 @@ import pytest
 from garverse.cli.main import main as cli_main
 from garverse.garment.templates import get_template
 from garverse.geometry.collision import count_inside
+from garverse.io.layout import RENDER_SET_FILES
 from garverse.io.mesh_io import read_mesh
+from garverse.io.render_view import read_render_view
+from garverse.io.synth_items import DeformationItem, DetailItem, FineItem, StyleItem, read_synth_index
 from garverse.synth import items as synth_items
-from garverse.synth.config import DATABASES, MINI
+from garverse.synth.config import DATABASES, MINI, SYNTH_SCHEMA_VERSION, SynthConfig
 from garverse.synth.runner import run_synth
+
+#: The module's fixture runs a mini synthesis (~75 s on 2 cores).
+pytestmark = pytest.mark.slow
 
 CATEGORY = "skirt"
 TINY_SIM = dataclasses.replace(MINI.drape, max_frames=6, min_frames=3, transition_frames=5, settle_frames=2, substeps=3)
 CONFIG = dataclasses.replace(MINI, categories=(CATEGORY,), workers=1, drape=TINY_SIM, deform=TINY_SIM,
-                             wrinkle=TINY_SIM, image_size=64)
+                             wrinkle=TINY_SIM).with_image_size(64)
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +39,11 @@ def test_manifest_schema(run_dir):
     root, manifest = run_dir
     m = json.loads((root / "manifest.json").read_text())
     assert m["schema_version"] == 1 and m["stage"] == "synth"
+    assert m["synth_schema_version"] == SYNTH_SCHEMA_VERSION
     assert m["config"]["seed"] == 0 and m["config"]["categories"] == [CATEGORY]
+    # The manifest reloads into the run's config, distributions included.
+    assert SynthConfig.from_dict(m["config"]) == CONFIG
+    assert m["config"]["camera"]["width"] == 64 and "image_size" not in m["config"]
     assert set(m["databases"]) == set(DATABASES)
     split = m["split"][CATEGORY]
     assert sorted(split["train"] + split["test"]) == list(range(CONFIG.count("fine")))
@@ -108,7 +118,8 @@ def test_deterministic_under_seed(run_dir, tmp_path):
     for db in ("style", "detail", "deformation"):
         shutil.copytree(root / db, tmp_path / "copy" / db)
     synth_items.make_fine_item(CONFIG, CATEGORY, 1, tmp_path / "copy")
-    for name in ("garment_posed.ply", "renders/view_00/image.png", "renders/view_00/normals_garment.png"):
+    for name in ("garment_posed.ply", "renders/view_00/image.png", "renders/view_00/normals_garment_front.png",
+                 "renders/view_00/normals_garment_back.png", "renders/view_00/maps.npz"):
         assert (root / "fine" / CATEGORY / "00001" / name).read_bytes() == \
             (tmp_path / "copy" / "fine" / CATEGORY / "00001" / name).read_bytes()
 
@@ -127,11 +138,69 @@ def test_resume_with_other_seed_is_refused(run_dir):
         run_synth(dataclasses.replace(CONFIG, seed=5), root)
 
 
+@pytest.mark.parametrize("field,value", [
+    ("camera", dataclasses.replace(CONFIG.camera, fov_y_deg=(20.0, 30.0))),
+    ("camera", dataclasses.replace(CONFIG.camera, width=96, height=96)),
+    ("appearance", dataclasses.replace(CONFIG.appearance, background_weights=(("flat", 1.0),))),
+    ("phenotypes", dataclasses.replace(CONFIG.phenotypes, age=(0.5, 0.6))),
+])
+def test_resume_with_other_distribution_is_refused(run_dir, field, value):
+    root, _ = run_dir
+    before = sorted(p.relative_to(root) for p in root.rglob("*"))
+    with pytest.raises(ValueError, match=rf"another configuration \(differs in \['{field}'\]\)"):
+        run_synth(dataclasses.replace(CONFIG, **{field: value}), root)
+    assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
+
+
+def test_resume_of_older_schema_is_refused(run_dir, tmp_path):
+    root, _ = run_dir
+    m = json.loads((root / "manifest.json").read_text())
+    m["synth_schema_version"] = 1
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ValueError, match="synth schema 1"):
+        run_synth(CONFIG, tmp_path)
+
+
+def test_readers_read_the_synthesis(run_dir):
+    """Every item of the mini run reads into its typed record, consistent with the run's config."""
+    root, _ = run_dir
+    index = read_synth_index(root)
+    assert index.categories == (CATEGORY,) and SynthConfig.from_dict(index.config) == CONFIG
+    assert {db: index.counts[db][CATEGORY] for db in DATABASES} == {db: CONFIG.count(db) for db in DATABASES}
+    assert sorted(index.split[CATEGORY].train + index.split[CATEGORY].test) == list(range(CONFIG.count("fine")))
+    faces = get_template(CATEGORY).mesh.faces
+    types = {"style": StyleItem, "detail": DetailItem, "deformation": DeformationItem, "fine": FineItem}
+    for db in DATABASES:
+        for i in range(CONFIG.count(db)):
+            item = index.read_item(db, CATEGORY, i)
+            assert isinstance(item, types[db]) and (item.category, item.index) == (CATEGORY, i)
+            if db == "deformation":
+                assert np.array_equal(item.rest.faces, faces) and item.body.pose_rotvec.shape[1:] == (104, 3)
+    fine = index.read_item("fine", CATEGORY, 0)
+    assert np.array_equal(fine.garment_posed.faces, faces) and len(fine.others) == 1
+    assert fine.sources.deformation < CONFIG.count("deformation") and abs(sum(fine.sources.style_weights) - 1) < 1e-9
+    assert len(fine.views) == CONFIG.renders_per_sample
+    view = read_render_view(index.item_dir("fine", CATEGORY, 0) / fine.views[0])
+    assert view.image.shape == (64, 64, 3) and view.normals_garment_back.shape == (64, 64, 3)
+    amodal = view.mask_amodal
+    assert amodal.sum() > 0 and np.array_equal(view.depth_garment_back > 0, amodal)
+    assert np.all(view.depth_garment_back[amodal] >= view.depth_garment_front[amodal])
+    assert np.array_equal(view.mask_visible, view.labels == 2) and not (view.mask_visible & ~amodal).any()
+    # The camera in the view sees the posed garment where the amodal mask is.
+    uv, z = view.camera.project(fine.garment_posed.vertices)
+    px = np.clip(np.floor(uv).astype(int), 0, 63)
+    assert np.all(z > 0) and amodal[px[:, 1], px[:, 0]].mean() > 0.9
+    assert sorted(p.name for p in (index.item_dir("fine", CATEGORY, 0) / fine.views[0]).iterdir()) == \
+        sorted(RENDER_SET_FILES.as_dict().values())
+
+
 def test_cli_bad_input(tmp_path, capsys):
     assert cli_main(["synth", "--preset", "mini", "--category", "hat", "--out", str(tmp_path / "a")]) == 2
     assert "unknown garment category" in capsys.readouterr().err
     assert cli_main(["synth", "--preset", "mini", "--count", "0", "--out", str(tmp_path / "b")]) == 2
     assert "count must be positive" in capsys.readouterr().err
+    assert cli_main(["synth", "--preset", "mini", "--image-size", "16", "--out", str(tmp_path / "b")]) == 2
+    assert "image_size >= 32" in capsys.readouterr().err
     blocker = tmp_path / "file"
     blocker.write_text("x")
     assert cli_main(["synth", "--preset", "mini", "--out", str(blocker / "sub")]) == 2

@@ -6,8 +6,9 @@ import pytest
 
 from garverse.core.categories import CATEGORIES
 from garverse.garment.layout import FRONT, build_topology
-from garverse.garment.layouts import BOUNDARY_ORDER, make_layout
-from garverse.garment.templates import build_template, get_template, template_metadata
+from garverse.core.categories import category_spec
+from garverse.garment.layouts import make_layout
+from garverse.garment.templates import TEMPLATE_VERSION, build_template, get_template, template_metadata
 from garverse.geometry.collision import count_inside
 from garverse.geometry.normals import face_normals
 from garverse.geometry.topology import boundary_loops, euler_characteristic, is_edge_manifold, unique_edges
@@ -22,7 +23,7 @@ def test_template_topology(category):
     # A sphere with h holes has Euler characteristic 2 - h; every vertex is used.
     assert euler_characteristic(f, len(v)) == 2 - len(t.boundaries)
     assert len(np.unique(f)) == len(v)
-    assert t.boundary_names == BOUNDARY_ORDER[category]
+    assert t.boundary_names == category_spec(category).boundaries
     # Boundary loops are closed, ordered along boundary edges, and cover every boundary edge.
     loops = boundary_loops(f)
     assert sorted(len(l) for l in loops) == sorted(len(b.vertex_indices) for b in t.boundaries)
@@ -54,13 +55,28 @@ def test_template_is_outward_oriented_and_outside_the_body(category, body):
     assert np.mean(np.sum(face_normals(v, f) * away, axis=1) > 0) > 0.9
 
 
+#: A fresh build may differ from the shipped asset by this much [m]. The build runs the body in
+#: float64 and its collision push-out is continuous, so CPUs differ by float64 round-off carried
+#: through the program: 1e-14 m measured between this machine's default and generic (non-SIMD)
+#: torch/OpenBLAS kernels, and 6e-8 m between a float32 and a float64 body. 1 um is 10^4 x the
+#: measured spread and 10^-4 of the 1-2.5 cm edge lengths: far below anything a garment shows.
+TEMPLATE_REBUILD_TOL_M = 1e-6
+
+
 @pytest.mark.parametrize("category", CATEGORIES)
 def test_shipped_template_equals_fresh_build(category):
+    """The shipped assets are canonical: structure exact, geometry within a justified tolerance."""
     shipped = get_template(category)
     fresh = build_template(category)
     assert np.array_equal(shipped.mesh.faces, fresh.mesh.faces)
-    assert np.abs(shipped.mesh.vertices - fresh.mesh.vertices).max() < 1e-6
+    assert shipped.boundary_names == fresh.boundary_names
+    for a, b in zip(shipped.boundaries, fresh.boundaries):
+        assert np.array_equal(a.vertex_indices, b.vertex_indices)
+        assert np.array_equal(a.strip_indices, b.strip_indices)
+    assert shipped.landmarks == fresh.landmarks
+    assert np.abs(shipped.mesh.vertices - fresh.mesh.vertices).max() < TEMPLATE_REBUILD_TOL_M
     meta = template_metadata(category)
+    assert meta["template_version"] == TEMPLATE_VERSION
     assert meta["num_vertices"] == shipped.mesh.num_vertices
     assert list(meta["boundaries"]) == list(shipped.boundary_names)
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import os
 
 import numpy as np
 import roma
@@ -20,35 +19,38 @@ from garverse.core.body import PHENOTYPE_LABELS, BodyParams, BodyState
 logger = logging.getLogger(__name__)
 
 
-@functools.lru_cache(maxsize=1)
-def _load_anny():
+@functools.lru_cache(maxsize=2)
+def _load_anny(dtype: torch.dtype, device: str):
     import warp
 
     # anny initialises warp for its skinning kernels; keep warp's start-up banner out of our logs.
     warp.config.log_level = getattr(warp, "LOG_WARNING", 30)
     import anny  # heavy: imported where used
 
-    model = anny.Anny(skinning_method="lbs").to(torch.float32)
+    model = anny.Anny(skinning_method="lbs").to(dtype=dtype, device=device)
     model.eval()
     return model
 
 
 class AnnyBody:
-    """Batched, float32, differentiable body model.
+    """Batched, differentiable body model in one dtype on one device (float32 on the CPU unless
+    asked otherwise; float64 where results must not depend on the machine, e.g. template builds).
 
-    One instance per process (``get_body()``); the anny module is shared.
+    One instance per (dtype, device) and process (``get_body()``); the anny module is shared.
     """
 
-    def __init__(self) -> None:
-        self.model = _load_anny()
+    def __init__(self, dtype: torch.dtype = torch.float32, device: str = "cpu") -> None:
+        self.dtype = dtype
+        self.device = torch.device(device)
+        self.model = _load_anny(dtype, device)
         if tuple(self.model.phenotype_labels) != PHENOTYPE_LABELS:
             raise RuntimeError(f"unexpected anny phenotype labels {self.model.phenotype_labels}")
         self.bone_labels: list[str] = list(self.model.bone_labels)
         self.num_bones = len(self.bone_labels)
         self.faces = self.model.get_triangular_faces().cpu().numpy().astype(np.int64)
         self.bone_parents = [int(p) for p in self.model.bone_parents]
-        w = torch.zeros(self.model.template_vertices.shape[0], self.num_bones, dtype=torch.float32)
-        w.scatter_add_(1, self.model.vertex_bone_indices.long(), self.model.vertex_bone_weights.float())
+        w = torch.zeros(self.model.template_vertices.shape[0], self.num_bones, dtype=dtype, device=self.device)
+        w.scatter_add_(1, self.model.vertex_bone_indices.long(), self.model.vertex_bone_weights.to(dtype))
         #: (V, J) dense skinning weights, rows sum to 1.
         self.skin_weights = w / w.sum(dim=1, keepdim=True).clamp_min(1e-12)
 
@@ -61,13 +63,16 @@ class AnnyBody:
 
     def default_params(self, batch_size: int = 1) -> BodyParams:
         """Mean body (all phenotypes 0.5), rest pose, no translation."""
+        kw = {"dtype": self.dtype, "device": self.device}
         return BodyParams(
-            torch.full((batch_size, len(PHENOTYPE_LABELS)), 0.5),
-            torch.zeros(batch_size, self.num_bones, 3),
-            torch.zeros(batch_size, 3),
+            torch.full((batch_size, len(PHENOTYPE_LABELS)), 0.5, **kw),
+            torch.zeros(batch_size, self.num_bones, 3, **kw),
+            torch.zeros(batch_size, 3, **kw),
         )
 
-    def _rest_model(self, phenotypes: torch.Tensor) -> dict[str, torch.Tensor]:
+    def rest_model(self, phenotypes: torch.Tensor) -> dict[str, torch.Tensor]:
+        """anny's rest model of shapes (B, 6): a dict with "rest_vertices" (B, V, 3) and
+        "rest_bone_poses" (B, J, 4, 4) (rest frame, metres), without posing."""
         # anny's internal steps of forward() (pinned anny==0.6.2), so that the rest model is
         # computed once per call instead of skinning twice.
         _, pheno, local, facial = self.model.get_tensor_inputs(None, phenotypes, None, None)
@@ -99,7 +104,7 @@ class AnnyBody:
     def forward(self, params: BodyParams) -> BodyState:
         """Evaluate shape and pose. Differentiable in all of ``params``."""
         b = params.batch_size
-        rest = self._rest_model(params.phenotypes)
+        rest = self.rest_model(params.phenotypes)
         rest_bone_poses = rest["rest_bone_poses"].expand(b, -1, -1, -1)
         delta = self.pose_to_delta_transforms(params, rest_bone_poses)
         bone_transforms, bone_poses = self.model.get_bone_transforms(delta, rest_bone_poses)
@@ -159,10 +164,8 @@ def inverse_lbs(points_posed: torch.Tensor, weights: torch.Tensor, bone_transfor
     return torch.linalg.solve(lin, (points_posed - a[..., :3, 3]).unsqueeze(-1)).squeeze(-1)
 
 
-@functools.lru_cache(maxsize=1)
-def get_body() -> AnnyBody:
-    """The process-wide body model (loads anny on first use)."""
-    torch_threads = os.environ.get("GARVERSE_TORCH_THREADS")
-    if torch_threads:
-        torch.set_num_threads(int(torch_threads))
-    return AnnyBody()
+@functools.lru_cache(maxsize=2)
+def get_body(dtype: torch.dtype = torch.float32, device: str = "cpu") -> AnnyBody:
+    """The process-wide body model of that dtype and device (loads anny on first use).
+    Threads: ``garverse.core.compute``."""
+    return AnnyBody(dtype, device)

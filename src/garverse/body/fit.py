@@ -1,6 +1,6 @@
 """Fit anny shape, pose and placement to one person's 2D/3D landmarks and mask (issue 4).
 
-Inputs are already in our conventions (``garverse.recon.person`` converts MediaPipe's): keypoints
+Inputs are already in our conventions (``garverse.vision.person`` converts MediaPipe's): keypoints
 in anny's COCO-23 order as continuous pixel coordinates, a visibility per keypoint, metric
 landmark positions in camera axes (used only for bone *directions*), and a soft person mask.
 
@@ -53,9 +53,11 @@ import torch
 from garverse.body import reduced_rig
 from garverse.body.anny_body import AnnyBody
 from garverse.body.keypoints import COCO23_LABELS, K, keypoint_weights
-from garverse.body.poses import JointLimits, _rest_offsets_deg
+from garverse.body.poses import JointLimits, rest_offsets_deg
+from garverse.geometry.projection import camera_tensors, project_points
 from garverse.core.body import BodyParams
 from garverse.core.camera import PerspectiveCamera
+from garverse.core.visibility import LANDMARK_SEEN, LANDMARK_USABLE, MASK_THRESHOLD
 
 logger = logging.getLogger(__name__)
 
@@ -80,7 +82,7 @@ BONE_PAIRS: tuple[tuple[str, str], ...] = (
     ("left_hip", "left_shoulder"), ("right_hip", "right_shoulder"),
 )
 
-SEEN_VISIBILITY = 0.5
+SEEN_VISIBILITY = LANDMARK_SEEN
 
 
 @dataclass(frozen=True)
@@ -150,14 +152,13 @@ def fitting_camera(width: int, height: int, fov_long_side_deg: float = 50.0) -> 
     return PerspectiveCamera(f, f, width / 2.0, height / 2.0, width, height, m)
 
 
+#: Depth clamp of the fit's projections [m] (a limb swung behind the camera must not give NaNs).
+MIN_DEPTH_M = 1e-3
+
+
 def _project(points_world: torch.Tensor, cam: PerspectiveCamera) -> tuple[torch.Tensor, torch.Tensor]:
-    r = torch.as_tensor(cam.world_to_camera[:3, :3], dtype=points_world.dtype)
-    t = torch.as_tensor(cam.world_to_camera[:3, 3], dtype=points_world.dtype)
-    pc = points_world @ r.T + t
-    z = pc[..., 2].clamp_min(1e-3)
-    u = cam.fx * pc[..., 0] / z + cam.cx
-    v = cam.fy * pc[..., 1] / z + cam.cy
-    return torch.stack([u, v], dim=-1), pc
+    w2c, intr = camera_tensors(cam, points_world.dtype)
+    return project_points(points_world, w2c, intr, MIN_DEPTH_M)
 
 
 def _unit(x: torch.Tensor) -> torch.Tensor:
@@ -184,11 +185,11 @@ def _torso_size_px(uv: np.ndarray, vis: np.ndarray) -> float:
              ("left_shoulder", "right_shoulder"), ("left_hip", "right_hip")]
     sizes = []
     for a, b in pairs[:2]:
-        if min(vis[K[a]], vis[K[b]]) >= 0.3:
+        if min(vis[K[a]], vis[K[b]]) >= LANDMARK_USABLE:
             sizes.append(np.linalg.norm(uv[K[a]] - uv[K[b]]))
     if sizes:
         return float(np.mean(sizes))
-    seen = vis >= 0.3
+    seen = vis >= LANDMARK_USABLE
     if seen.sum() >= 2:  # fall back: a fraction of the landmark extent
         ext = uv[seen].max(0) - uv[seen].min(0)
         return float(max(ext.max() / 3.0, 10.0))
@@ -208,7 +209,7 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
         mask: (H, W) person mask in [0, 1] (or None to skip the silhouette terms).
         image_size: (W, H) pixels.
         landmark_offsets: (23, 3) metres, anny's rest frame: where the observed landmarks sit
-            relative to anny's COCO keypoints (``garverse.recon.landmark_calibration``); the
+            relative to anny's COCO keypoints (``garverse.body.landmark_offsets`, trainer `garverse.train.landmark_calibration``); the
             observation terms compare the landmarks with the keypoints so shifted (the regressor's
             vertices moved by o_k at rest, then skinned), the result reports anny's own keypoints.
             None: the landmarks are anny's keypoints.
@@ -219,13 +220,13 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
     lim = JointLimits.for_body(body)
     gen = torch.Generator().manual_seed(config.seed)
 
-    vis = np.where(np.asarray(visibility) >= 0.3, np.asarray(visibility), 0.0)
+    vis = np.where(np.asarray(visibility) >= LANDMARK_USABLE, np.asarray(visibility), 0.0)
     uv_obs = torch.as_tensor(keypoints_uv, dtype=torch.float32)
     vis_t = torch.as_tensor(vis, dtype=torch.float32)
     s_px = _torso_size_px(keypoints_uv, vis)
     dirs_obs = torch.as_tensor(keypoints_camera, dtype=torch.float32)
 
-    prep = _prepared(body)
+    prep = prepared_fit(body)
     rig = prep.rig
     offsets_t = None if landmark_offsets is None else torch.as_tensor(landmark_offsets, dtype=torch.float32)
     if offsets_t is not None and offsets_t.shape != (len(COCO23_LABELS), 3):
@@ -243,7 +244,7 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
     lower = torch.as_tensor(lim.lower[fit_idx], dtype=torch.float32)
     upper = torch.as_tensor(lim.upper[fit_idx], dtype=torch.float32)
     # relaxed standing in anatomical coordinates relative to the rest pose (prior mean / init)
-    offsets = _rest_offsets_deg(body)
+    offsets = rest_offsets_deg(body)
     relaxed = torch.zeros(len(fit_labels), 3)
     relaxed_deg = {"upperarm01": (0.0, 12.0, 0.0), "lowerarm01": (15.0, 0.0, 0.0),
                    "upperleg01": (0.0, 2.0, 0.0), "lowerleg01": (3.0, 0.0, 0.0)}
@@ -260,7 +261,7 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
 
     # -- initial global orientation from MediaPipe's metric torso, depth from bone lengths
     def has(*names):
-        return all(vis[K[n]] >= 0.3 for n in names)
+        return all(vis[K[n]] >= LANDMARK_USABLE for n in names)
 
     r_wc = WORLD_TO_CAMERA_ROTATION
     kc = np.asarray(keypoints_camera, np.float64)
@@ -322,7 +323,7 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
         a_uv = (np.asarray(keypoints_uv)[K[anchor[0]]] + np.asarray(keypoints_uv)[K[anchor[1]]]) / 2
         a_body = (kp0[K[anchor[0]]] + kp0[K[anchor[1]]]) / 2
     else:
-        seen = vis >= 0.3
+        seen = vis >= LANDMARK_USABLE
         a_uv = np.asarray(keypoints_uv)[seen].mean(0) if seen.any() else np.array([width / 2, height / 2])
         a_body = kp0[:17].mean(0)
     ray = np.array([(a_uv[0] - cam.cx) / cam.fx, (a_uv[1] - cam.cy) / cam.fy, 1.0]) * depth
@@ -336,7 +337,7 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
         from scipy.ndimage import distance_transform_edt
         from scipy.spatial import cKDTree
 
-        m = np.asarray(mask) >= 0.5
+        m = np.asarray(mask) >= MASK_THRESHOLD
         if m.any():
             dist_out = distance_transform_edt(~m).astype(np.float32) / s_px
             sil_field = torch.from_numpy(dist_out)[None, None]
@@ -447,7 +448,7 @@ def fit_body(body: AnnyBody, keypoints_uv: np.ndarray, visibility: np.ndarray,
             nonlocal terms
             opt.zero_grad()
             phen = torch.sigmoid(phen_logit)
-            rest2 = body._rest_model(phen)
+            rest2 = body.rest_model(phen)
             kp, v = posed(angles, trans, reduced_rig.rest_frames(rig, rest2["rest_bone_poses"]),
                           observed_moments(rest2["rest_vertices"]), rest2["rest_vertices"][:, sil_vertices])
             total, terms = energy(kp, v, angles, phen)
@@ -487,7 +488,7 @@ LIMB_CHAINS: tuple[tuple[tuple[str, str, str], ...], ...] = (
 )
 
 
-def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The smallest rotation (3, 3) taking unit vector a to unit vector b (no twist)."""
     from scipy.spatial.transform import Rotation
 
@@ -527,7 +528,7 @@ def _init_limbs(angles: torch.Tensor, fit_labels, frames: torch.Tensor, lower: t
                 f = fit_labels.index(f"{base}.{'L' if side == 'left' else 'R'}")
                 d_rest = _unit_np(kp_rest[t] - kp_rest[h])
                 d_target = _unit_np(cam_to_world @ (keypoints_camera[t] - keypoints_camera[h]))
-                g = _min_rotation(d_rest, r_acc.T @ d_target)
+                g = min_rotation(d_rest, r_acc.T @ d_target)
                 local = Rotation.from_matrix(axes[f].T @ g @ axes[f]).as_rotvec()
                 anat = torch.as_tensor(frames[f].double().numpy() @ local, dtype=torch.float32)
                 angles[0, f] = torch.maximum(torch.minimum(anat, upper[f]), lower[f])
@@ -562,10 +563,11 @@ def _prepared_for(body_id: int, body: AnnyBody) -> _Prepared:
     support = torch.nonzero(kw.abs().sum(0) > 0).squeeze(1)
     skin_kp = reduced_rig.keypoint_skin_weights(kw[:, support], rig.weights[support])
     with torch.no_grad():
-        rest = body._rest_model(torch.full((1, 6), 0.5))
+        rest = body.rest_model(torch.full((1, 6), 0.5))
     rest = {k: v.detach() for k, v in rest.items()}
     return _Prepared(rig, kw, support, skin_kp, rest, reduced_rig.rest_frames(rig, rest["rest_bone_poses"]))
 
 
-def _prepared(body: AnnyBody) -> _Prepared:
+def prepared_fit(body: AnnyBody) -> _Prepared:
+    """The fit's per-body precomputations (reduced rig, keypoint weights; cached per body)."""
     return _prepared_for(id(body), body)

@@ -30,19 +30,19 @@ def mirror_label(name: str) -> str:
 #: COCO-17 index of each keypoint's left/right partner.
 COCO17_MIRROR: tuple[int, ...] = tuple(COCO17_LABELS.index(mirror_label(n)) for n in COCO17_LABELS)
 
-@functools.lru_cache(maxsize=1)
-def _regressor(model_id: int, model):
+@functools.lru_cache(maxsize=2)
+def _regressor(model_id: int, model, dtype: torch.dtype):
     import anny
 
     reg = anny.KeypointsRegressor.coco(model)
     if tuple(reg.labels) != COCO23_LABELS:
         raise RuntimeError(f"unexpected anny COCO keypoint labels {reg.labels}")
-    return reg.regression_weights.to(torch.float32)
+    return reg.regression_weights.to(dtype)
 
 
 def keypoint_weights(body) -> torch.Tensor:
-    """(23, V) float32 regression weights (rows sum to 1)."""
-    return _regressor(id(body.model), body.model)
+    """(23, V) regression weights in the body's dtype (rows sum to 1)."""
+    return _regressor(id(body.model), body.model, body.dtype)
 
 
 def keypoints_from_vertices(body, vertices: torch.Tensor) -> torch.Tensor:

@@ -127,7 +127,7 @@ def _joint_frames(body: "AnnyBody") -> dict[str, np.ndarray]:
     return frames
 
 
-def _rest_offsets_deg(body: "AnnyBody") -> dict[str, np.ndarray]:
+def rest_offsets_deg(body: "AnnyBody") -> dict[str, np.ndarray]:
     """Anatomical angles of the rest pose itself (the A-pose is not anatomical zero)."""
     sk = _rest_skeleton(id(body), body)
     out = {}
@@ -204,7 +204,7 @@ class JointLimits:
 @functools.lru_cache(maxsize=4)
 def _limits_for(body_id: int, body: "AnnyBody") -> JointLimits:
     frames_by_bone = _joint_frames(body)
-    offsets = _rest_offsets_deg(body)
+    offsets = rest_offsets_deg(body)
     j = len(body.bone_labels)
     frames = np.tile(np.eye(3), (j, 1, 1))
     lower = np.full((j, 3), -GENERIC_LIMIT_RAD)
@@ -310,7 +310,7 @@ def _arm_ik_deg(body_id: int, body: "AnnyBody", kind: str, side: str) -> tuple[t
         sol = least_squares(residual, np.clip(x0, lo + 1e-6, hi - 1e-6), bounds=(lo, hi))
         if best is None or sol.cost < best.cost:
             best = sol
-    off = _rest_offsets_deg(body)
+    off = rest_offsets_deg(body)
     shoulder = np.degrees(best.x[:3]) + off[f"upperarm01.{side}"]
     elbow = np.array([np.degrees(best.x[3]), 0.0, 0.0]) + off[f"lowerarm01.{side}"]
     return tuple(shoulder.tolist()), tuple(elbow.tolist())
@@ -438,7 +438,7 @@ def sample_pose(rng: np.random.Generator, body: "AnnyBody", kind: str | None = N
         kind = POSE_KINDS[int(rng.integers(len(POSE_KINDS)))]
     mean_deg, jitter_deg = _anatomical_mean(kind, rng, body)
     lim = JointLimits.for_body(body)
-    offsets = _rest_offsets_deg(body)
+    offsets = rest_offsets_deg(body)
     index = {b: i for i, b in enumerate(lim.bone_labels)}
     anatomical = np.zeros((len(lim.bone_labels), 3))
     # anatomical defaults for every limited joint = anatomical zero (arms down, elbows straight),

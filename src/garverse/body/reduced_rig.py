@@ -72,10 +72,10 @@ def reduce_rig(body, moving_bone_labels) -> ReducedRig:
         while a not in pos:
             a = body.bone_parents[a]
         parents.append(pos[a])
-    collapse = torch.zeros(body.num_bones, len(moving))
+    collapse = torch.zeros(body.num_bones, len(moving), dtype=body.skin_weights.dtype)
     collapse[torch.arange(body.num_bones), torch.tensor(owner)] = 1.0
     weights = body.skin_weights @ collapse
-    ref = body.model.reference_bone_orientations[moving].to(torch.float32)
+    ref = body.model.reference_bone_orientations[moving].to(body.skin_weights.dtype)
     return ReducedRig(tuple(moving), tuple(parents), weights, ref)
 
 
@@ -88,7 +88,7 @@ class RestFrames:
 
 
 def rest_frames(rig: ReducedRig, rest_bone_poses: torch.Tensor) -> RestFrames:
-    """From anny rest bone poses (B or 1, J, 4, 4) (``AnnyBody._rest_model``); differentiable."""
+    """From anny rest bone poses (B or 1, J, 4, 4) (``AnnyBody.rest_model``); differentiable."""
     sel = rest_bone_poses[:, list(rig.bone_indices)]
     axes = sel[..., :3, :3] @ rig.reference_orientations.transpose(-1, -2)
     return RestFrames(sel[..., :3, 3], axes)

@@ -27,11 +27,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    import torch
-
+    from garverse.core.compute import configure_threads
     from garverse.recon.body_stage import BodyStageConfig, run_body_stage
 
-    torch.set_num_threads(1)  # 2-core machines oversubscribe badly (notes/environment.md)
+    configure_threads()
     cfg = BodyStageConfig(person=args.person)
     if args.max_side:
         cfg = dataclasses.replace(cfg, max_side_px=args.max_side)

@@ -17,6 +17,8 @@ def add_parser(sub) -> None:
     p.add_argument("--category", action="append", default=None,
                    help="garment category (repeatable; default: all five)")
     p.add_argument("--count", type=int, default=None, help="fine samples per category (overrides the preset)")
+    p.add_argument("--image-size", type=int, default=None,
+                   help="render width = height in pixels (overrides the preset: mini 128, default 512)")
     p.add_argument("--seed", type=int, default=0, help="master seed (same seed -> same dataset)")
     p.add_argument("--workers", type=int, default=2, help="worker processes")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -35,6 +37,8 @@ def run(args: argparse.Namespace) -> int:
     if args.count is not None:
         changes["num_fine"] = args.count
     cfg = dataclasses.replace(cfg, **changes)
+    if args.image_size is not None:
+        cfg = cfg.with_image_size(args.image_size)
 
     bars = {}
     progress = None

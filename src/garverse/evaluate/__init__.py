@@ -1,21 +1,26 @@
-"""Evaluation stage: reconstruction metrics (docs/metrics.md) and the registration protocol."""
+"""Evaluation stage: reconstruction metrics (docs/metrics.md). The pure metric functions live in
+:mod:`garverse.geometry.metrics` and :mod:`garverse.geometry.iou`; the registration protocol in
+:mod:`garverse.register.protocol`."""
 
-from garverse.evaluate.closing import cap_holes
 from garverse.evaluate.metrics import (
     FSCORE_THRESHOLDS_MM,
     MeshMetrics,
     SurfaceMetrics,
+    VertexDistances,
     boundary_iou,
     chamfer_distance_mm,
     evaluate_meshes,
+    flipped_face_fraction,
     occupancy_iou,
     silhouette_iou,
     surface_metrics,
+    vertex_distances,
     volume_iou,
 )
+from garverse.geometry.closing import cap_holes
 
 __all__ = [
-    "FSCORE_THRESHOLDS_MM", "MeshMetrics", "SurfaceMetrics", "boundary_iou", "cap_holes",
-    "chamfer_distance_mm", "evaluate_meshes", "occupancy_iou", "silhouette_iou", "surface_metrics",
-    "volume_iou",
+    "FSCORE_THRESHOLDS_MM", "MeshMetrics", "SurfaceMetrics", "VertexDistances", "boundary_iou", "cap_holes",
+    "chamfer_distance_mm", "evaluate_meshes", "flipped_face_fraction", "occupancy_iou", "silhouette_iou",
+    "surface_metrics", "vertex_distances", "volume_iou",
 ]

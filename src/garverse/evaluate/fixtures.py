@@ -35,6 +35,22 @@ def sphere_mesh(radius_m: float = 1.0, subdivisions: int = 5) -> TriMesh:
     return TriMesh(np.asarray(m.vertices), np.asarray(m.faces))
 
 
+def mobius_strip(radius_m: float = 0.3, half_width_m: float = 0.05, num_segments: int = 48) -> TriMesh:
+    """A Möbius strip: the segment of half-width ``half_width_m`` normal to a circle of ``radius_m``
+    (z = 0) turning by pi once around it. Non-orientable, so no winding of its faces is consistent:
+    the two faces across the seam traverse their shared edge the same way (a repeated half-edge), and
+    no hole capping can give a closed, consistently wound surface. One boundary loop."""
+    th = np.linspace(0.0, 2 * np.pi, num_segments, endpoint=False)
+    radial = np.stack([np.cos(th), np.sin(th), np.zeros_like(th)], 1)
+    d = np.cos(th / 2)[:, None] * radial + np.sin(th / 2)[:, None] * np.array([0.0, 0.0, 1.0])
+    v = np.concatenate([radius_m * radial + half_width_m * d, radius_m * radial - half_width_m * d])
+    top, bot = np.arange(num_segments), num_segments + np.arange(num_segments)
+    # after a full turn the direction d has flipped: segment N-1 joins top to bottom and back
+    top_next, bot_next = np.r_[top[1:], bot[0]], np.r_[bot[1:], top[0]]
+    f = np.concatenate([np.stack([top, bot, bot_next], 1), np.stack([top, bot_next, top_next], 1)])
+    return TriMesh(v, f)
+
+
 def tube_grid_faces(num_rows: int, num_cols: int) -> np.ndarray:
     """Faces of a (rows x cols) grid closed around the columns, CCW seen from outside when rows go
     down (-Z) and columns go counter-clockwise seen from above."""

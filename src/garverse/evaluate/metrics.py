@@ -1,190 +1,138 @@
-"""Reconstruction metrics (paper §5, after Mescheder et al. 2019), exact formulas below.
+"""Evaluation of one predicted garment against its ground truth (paper §5; formulas in
+:mod:`garverse.geometry.metrics` and docs/metrics.md).
 
-Notation: P = predicted surface, G = ground-truth surface, S_P / S_G = N points drawn uniformly by
-area on each (seeded, :func:`garverse.geometry.sampling.sample_surface`), d(x, Y) = Euclidean
-distance from x to the closest point of surface Y (point-to-*surface*, not to Y's samples),
-c_Y(x) that closest point, n_Y(.) the unit face normal of Y. All inputs in metres.
+:func:`evaluate_meshes` computes each metric group on its own: one that cannot be computed (a mesh
+whose holes cannot be capped for the volume IoU, a prediction without the template's topology for
+the flipped-face fraction, a missing optional package) is ``None`` in the result and its reason is
+in :attr:`MeshMetrics.unavailable`; the other groups are still reported.
 
-- Chamfer (mm, **not squared**):
-  CD_{P->G} = 1000 * mean_{p in S_P} d(p, G);  CD_{G->P} = 1000 * mean_{g in S_G} d(g, P);
-  CD = (CD_{P->G} + CD_{G->P}) / 2   (the mean of the two directions, not their sum).
-- Normal consistency (unitless, in [0, 1], orientation-free):
-  NC_{P->G} = mean_{p in S_P} |n_P(p) . n_G(c_G(p))|;  NC = (NC_{P->G} + NC_{G->P}) / 2.
-- F-score at tau (5, 10, 20 mm): precision = frac_{p in S_P}[d(p, G) < tau],
-  recall = frac_{g in S_G}[d(g, P) < tau], F = 2 precision recall / (precision + recall), 0 if both 0.
-- Volumetric IoU: both meshes get their holes capped (:func:`cap_holes`); Q = M points uniform in
-  the axis-aligned box around both, padded by 5 % of its diagonal; inside(x) = [winding number
-  > 0.5]; IoU = |{q: in_P and in_G}| / |{q: in_P or in_G}| (1 if both empty). A Monte-Carlo
-  estimate: standard error ~ sqrt(IoU (1 - IoU) / |union samples|).
-- Boundary IoU: the volumetric IoU of the boundary regions, i.e. of the unions of tubes of radius r
-  around each set's boundary curves (the paper's boundary cylinders, §4.3), estimated the same way.
-- Silhouette IoU: |A and B| / |A or B| over the pixels of two (H, W) boolean masks (1 if both empty).
+The pure metric functions are re-exported here for users of ``garverse.evaluate``.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
+from typing import Callable, Literal, TypeVar
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from garverse.core.mesh import TriMesh
-from garverse.evaluate.closing import cap_holes
-from garverse.geometry.nearest import MeshProximity
-from garverse.geometry.sampling import resample_polyline, sample_surface
+from garverse.geometry.iou import mask_iou
+from garverse.geometry.metrics import (
+    FSCORE_THRESHOLDS_MM,
+    NUM_SURFACE_SAMPLES,
+    NUM_VOLUME_SAMPLES,
+    SurfaceMetrics,
+    VertexDistances,
+    boundary_iou,
+    chamfer_distance_mm,
+    flipped_face_fraction,
+    point_to_surface,
+    surface_metrics,
+    vertex_distances,
+    volume_iou,
+)
 
-#: F-score thresholds, millimetres (issue 3).
-FSCORE_THRESHOLDS_MM: tuple[float, ...] = (5.0, 10.0, 20.0)
-#: Default sample counts: ~0.1 mm standard error on Chamfer for garment-sized meshes.
-NUM_SURFACE_SAMPLES = 100_000
-NUM_VOLUME_SAMPLES = 200_000
+__all__ = [
+    "FSCORE_THRESHOLDS_MM", "METRIC_ERRORS", "MeshMetrics", "MetricName", "NUM_SURFACE_SAMPLES",
+    "NUM_VOLUME_SAMPLES", "SurfaceMetrics", "VertexDistances", "boundary_iou", "chamfer_distance_mm",
+    "evaluate_meshes", "flipped_face_fraction", "occupancy_iou", "point_to_surface", "silhouette_iou",
+    "surface_metrics", "vertex_distances", "volume_iou",
+]
 
+log = logging.getLogger(__name__)
 
-@dataclass(frozen=True)
-class SurfaceMetrics:
-    """Chamfer, normal consistency and F-scores between two surfaces (formulas: module docstring)."""
+#: The metric groups of :class:`MeshMetrics`, each computed (or found unavailable) on its own.
+MetricName = Literal["surface", "volume_iou", "vertex_distances", "flipped_face_fraction"]
+#: Failures that make one metric unavailable instead of stopping the evaluation: bad or unclosable
+#: input (``ValueError``), a failing native library (``RuntimeError``), a missing optional package
+#: (``ImportError``), a mesh too large for the volume test (``MemoryError``). Anything else is a bug
+#: and propagates.
+METRIC_ERRORS: tuple[type[BaseException], ...] = (ValueError, RuntimeError, ImportError, MemoryError)
+NO_TEMPLATE = "no template mesh given (needs a mesh with the prediction's faces, posed like it)"
 
-    chamfer_mm: float
-    chamfer_pred_to_gt_mm: float
-    chamfer_gt_to_pred_mm: float
-    normal_consistency: float
-    normal_consistency_pred_to_gt: float
-    normal_consistency_gt_to_pred: float
-    fscore: dict[float, float] = field(default_factory=dict)  # tau_mm -> F
-    precision: dict[float, float] = field(default_factory=dict)
-    recall: dict[float, float] = field(default_factory=dict)
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
 class MeshMetrics:
-    """All mesh-vs-mesh metrics of one item."""
+    """All mesh-vs-mesh metrics of one item; one type whatever failed.
 
-    surface: SurfaceMetrics
-    volume_iou: float
+    Each group (:data:`MetricName`) is ``None`` exactly when it is a key of ``unavailable``, whose
+    value says why (one line, e.g. ``"ValueError: half-edge (3, 7) occurs twice: ..."``).
+    """
 
-    def as_dict(self) -> dict:
-        s = self.surface
-        out = {
-            "chamfer_mm": s.chamfer_mm,
-            "chamfer_pred_to_gt_mm": s.chamfer_pred_to_gt_mm,
-            "chamfer_gt_to_pred_mm": s.chamfer_gt_to_pred_mm,
-            "normal_consistency": s.normal_consistency,
-            "normal_consistency_pred_to_gt": s.normal_consistency_pred_to_gt,
-            "normal_consistency_gt_to_pred": s.normal_consistency_gt_to_pred,
-        }
-        for t in sorted(s.fscore):
-            out[f"fscore_{t:g}mm"] = s.fscore[t]
+    surface: SurfaceMetrics | None
+    volume_iou: float | None
+    vertex_distances: VertexDistances | None
+    flipped_face_fraction: float | None
+    unavailable: dict[str, str] = field(default_factory=dict)
+    fscore_thresholds_mm: tuple[float, ...] = FSCORE_THRESHOLDS_MM
+
+    def as_dict(self) -> dict[str, float | None]:
+        """Flat ``{name: value}`` of every reported number (mm / unitless), ``None`` where the group
+        is unavailable; the same keys whatever failed."""
+        s, vd = self.surface, self.vertex_distances
+        out: dict[str, float | None] = {
+            k: None if s is None else getattr(s, k)
+            for k in ("chamfer_mm", "chamfer_pred_to_gt_mm", "chamfer_gt_to_pred_mm", "normal_consistency",
+                      "normal_consistency_pred_to_gt", "normal_consistency_gt_to_pred")}
+        for t in sorted(self.fscore_thresholds_mm):
+            out[f"fscore_{t:g}mm"] = None if s is None else s.fscore[t]
         out["volume_iou"] = self.volume_iou
+        for k in ("pred_to_gt_p99_mm", "pred_to_gt_max_mm", "gt_to_pred_p99_mm", "gt_to_pred_max_mm"):
+            out[f"vertex_{k}"] = None if vd is None else getattr(vd, k)
+        out["flipped_face_fraction"] = self.flipped_face_fraction
         return out
 
 
-def _check_mesh(mesh: TriMesh, what: str) -> None:
-    if mesh.num_faces == 0:
-        raise ValueError(f"{what} mesh is empty (no faces)")
-    if not np.isfinite(mesh.vertices).all():
-        raise ValueError(f"{what} mesh has NaN or infinite vertex coordinates")
-
-
-def point_to_surface(points: np.ndarray, mesh: TriMesh) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) distances d(x, mesh) and (N, 3) unit face normals at the closest points."""
-    c = MeshProximity(mesh.vertices, mesh.faces).closest(points)
-    return c.distances, c.normals
-
-
-def surface_metrics(pred: TriMesh, gt: TriMesh, num_samples: int = NUM_SURFACE_SAMPLES, seed: int = 0,
-                    thresholds_mm: tuple[float, ...] = FSCORE_THRESHOLDS_MM) -> SurfaceMetrics:
-    """Chamfer (mm), normal consistency and F-scores of ``pred`` against ``gt`` (module docstring).
-
-    Deterministic for a given ``seed``: the two sample sets use seeds derived from it.
-    """
-    _check_mesh(pred, "predicted"); _check_mesh(gt, "ground-truth")
-    ss = np.random.SeedSequence(seed).spawn(2)
-    sp_ = sample_surface(pred.vertices, pred.faces, num_samples, np.random.default_rng(ss[0]))
-    sg = sample_surface(gt.vertices, gt.faces, num_samples, np.random.default_rng(ss[1]))
-    d_pg, n_g_at = point_to_surface(sp_.points, gt)
-    d_gp, n_p_at = point_to_surface(sg.points, pred)
-    nc_pg = float(np.abs((sp_.normals * n_g_at).sum(1)).mean())
-    nc_gp = float(np.abs((sg.normals * n_p_at).sum(1)).mean())
-    cd_pg, cd_gp = 1000.0 * float(d_pg.mean()), 1000.0 * float(d_gp.mean())
-    fs, pr, rc = {}, {}, {}
-    for t in thresholds_mm:
-        p = float((d_pg < t / 1000.0).mean())
-        r = float((d_gp < t / 1000.0).mean())
-        pr[t], rc[t] = p, r
-        fs[t] = 0.0 if p + r == 0 else 2 * p * r / (p + r)
-    return SurfaceMetrics(0.5 * (cd_pg + cd_gp), cd_pg, cd_gp, 0.5 * (nc_pg + nc_gp), nc_pg, nc_gp, fs, pr, rc)
-
-
-def chamfer_distance_mm(pred: TriMesh, gt: TriMesh, num_samples: int = NUM_SURFACE_SAMPLES,
-                        seed: int = 0) -> float:
-    """CD = (CD_{P->G} + CD_{G->P}) / 2 in millimetres (module docstring)."""
-    return surface_metrics(pred, gt, num_samples, seed).chamfer_mm
-
-
-def _iou_from_occupancy(a: np.ndarray, b: np.ndarray) -> float:
-    union = np.logical_or(a, b).sum()
-    return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
-
-
-def _padded_box_samples(lo: np.ndarray, hi: np.ndarray, num: int, seed: int) -> np.ndarray:
-    pad = 0.05 * np.linalg.norm(hi - lo)
-    lo, hi = lo - pad, hi + pad
-    rng = np.random.default_rng(seed)
-    return lo + rng.random((num, 3)) * (hi - lo)
-
-
-def inside_mask(mesh: TriMesh, points: np.ndarray) -> np.ndarray:
-    """(N,) bool: generalised winding number of the hole-capped mesh > 0.5 (Jacobson et al. 2013)."""
-    import igl
-
-    closed = cap_holes(mesh)
-    w = igl.fast_winding_number(closed.vertices, closed.faces, np.ascontiguousarray(points, dtype=np.float64))
-    return np.asarray(w) > 0.5
-
-
-def volume_iou(pred: TriMesh, gt: TriMesh, num_samples: int = NUM_VOLUME_SAMPLES, seed: int = 0) -> float:
-    """Volumetric IoU of the hole-capped meshes from inside tests on uniform box samples."""
-    _check_mesh(pred, "predicted"); _check_mesh(gt, "ground-truth")
-    allv = np.vstack([pred.vertices, gt.vertices])
-    q = _padded_box_samples(allv.min(0), allv.max(0), num_samples, seed)
-    return _iou_from_occupancy(inside_mask(pred, q), inside_mask(gt, q))
+def _attempt(name: MetricName, compute: Callable[[], T], unavailable: dict[str, str]) -> T | None:
+    try:
+        return compute()
+    except METRIC_ERRORS as exc:
+        unavailable[name] = f"{type(exc).__name__}: {exc}"
+        log.warning("%s unavailable: %s", name, unavailable[name])
+        return None
 
 
 def evaluate_meshes(pred: TriMesh, gt: TriMesh, num_surface_samples: int = NUM_SURFACE_SAMPLES,
-                    num_volume_samples: int = NUM_VOLUME_SAMPLES, seed: int = 0) -> MeshMetrics:
-    return MeshMetrics(surface_metrics(pred, gt, num_surface_samples, seed),
-                       volume_iou(pred, gt, num_volume_samples, seed))
+                    num_volume_samples: int = NUM_VOLUME_SAMPLES, seed: int = 0,
+                    template: TriMesh | None = None,
+                    thresholds_mm: tuple[float, ...] = FSCORE_THRESHOLDS_MM) -> MeshMetrics:
+    """Every metric of ``pred`` against ``gt`` (metres, one frame), each group independently.
+
+    Args:
+        pred, gt: predicted and ground-truth meshes.
+        template: a mesh with ``pred``'s faces (the template topology) in the pose and frame of the
+            prediction, e.g. the posed coarse garment a registration started from; its face normals
+            are the reference orientation of the flipped-face fraction. ``None``: that metric is
+            unavailable (reason :data:`NO_TEMPLATE`).
+    Returns:
+        :class:`MeshMetrics`; never raises for a metric that cannot be computed (see
+        :data:`METRIC_ERRORS`).
+    """
+    unavailable: dict[str, str] = {}
+    surface = _attempt("surface", lambda: surface_metrics(pred, gt, num_surface_samples, seed, thresholds_mm),
+                       unavailable)
+    iou = _attempt("volume_iou", lambda: volume_iou(pred, gt, num_volume_samples, seed), unavailable)
+    vd = _attempt("vertex_distances", lambda: vertex_distances(pred, gt), unavailable)
+    if template is None:
+        flipped = None
+        unavailable["flipped_face_fraction"] = NO_TEMPLATE
+    else:
+        flipped = _attempt("flipped_face_fraction", lambda: flipped_face_fraction(pred, template), unavailable)
+    return MeshMetrics(surface, iou, vd, flipped, unavailable, tuple(thresholds_mm))
 
 
-def boundary_iou(pred_curves: list[np.ndarray], gt_curves: list[np.ndarray], radius_m: float = 0.01,
-                 num_samples: int = NUM_VOLUME_SAMPLES, seed: int = 0) -> float:
-    """IoU of the boundary regions: the union of tubes of radius ``radius_m`` around the closed
-    polylines ``pred_curves`` vs ``gt_curves`` (each (K, 3) ordered loop points, metres)."""
-    if not pred_curves or not gt_curves:
-        raise ValueError("boundary IoU needs at least one boundary curve on each side")
-    spacing = radius_m / 20.0  # point-to-curve error <= spacing^2 / (8 r) = r / 3200
-    dense_p = np.vstack([resample_polyline(c, spacing) for c in pred_curves])
-    dense_g = np.vstack([resample_polyline(c, spacing) for c in gt_curves])
-    allp = np.vstack([dense_p, dense_g])
-    lo, hi = allp.min(0) - radius_m, allp.max(0) + radius_m
-    rng = np.random.default_rng(seed)
-    q = lo + rng.random((num_samples, 3)) * (hi - lo)
-    in_p = cKDTree(dense_p).query(q, k=1)[0] < radius_m
-    in_g = cKDTree(dense_g).query(q, k=1)[0] < radius_m
-    return _iou_from_occupancy(in_p, in_g)
-
-
-def occupancy_iou(pred: np.ndarray, gt: np.ndarray) -> float:
-    """|pred and gt| / |pred or gt| of two boolean arrays of one shape (1 if both empty)."""
-    a, b = np.asarray(pred, dtype=bool), np.asarray(gt, dtype=bool)
-    if a.shape != b.shape:
-        raise ValueError(f"occupancy shapes differ: {a.shape} vs {b.shape}")
-    return _iou_from_occupancy(a, b)
+#: |pred and gt| / |pred or gt| of two boolean arrays of one shape (1 if both empty); the name
+#: this module always had for :func:`garverse.geometry.iou.mask_iou`.
+occupancy_iou = mask_iou
 
 
 def silhouette_iou(mask_pred: np.ndarray, mask_gt: np.ndarray) -> float:
-    """2D silhouette IoU of two (H, W) masks (nonzero = garment)."""
-    a, b = np.asarray(mask_pred), np.asarray(mask_gt)
+    """2D silhouette IoU |A and B| / |A or B| of two (H, W) masks (nonzero = garment; 1 if both empty)."""
+    a = np.asarray(mask_pred)
     if a.ndim != 2:
         raise ValueError(f"masks must be (H, W), got {a.shape}")
-    return occupancy_iou(a != 0, b != 0)
+    return mask_iou(a, mask_gt)

@@ -32,12 +32,14 @@ class BodyContext:
     measurements: BodyMeasurements
 
 
-def body_context(phenotypes: np.ndarray) -> BodyContext:
+def body_context(phenotypes: np.ndarray, dtype: torch.dtype = torch.float32) -> BodyContext:
+    """The rest body of ``phenotypes`` (6,), evaluated by anny in ``dtype`` (float32 as the dataset;
+    float64 for the template build, whose result must not depend on the machine)."""
     from garverse.body.anny_body import get_body
 
-    body = get_body()
+    body = get_body(dtype)
     params = body.default_params(1)
-    params = BodyParams(torch.as_tensor(np.asarray(phenotypes, dtype=np.float32)).reshape(1, -1),
+    params = BodyParams(torch.as_tensor(np.asarray(phenotypes), dtype=dtype).reshape(1, -1),
                         params.pose_rotvec, params.translation)
     with torch.no_grad():
         state = body.forward(params)
@@ -48,7 +50,7 @@ def body_context(phenotypes: np.ndarray) -> BodyContext:
     return BodyContext(np.asarray(phenotypes, dtype=np.float64), v, body.faces, j, w, tuple(body.bone_labels), m)
 
 
-@functools.lru_cache(maxsize=1)
-def mean_body_context() -> BodyContext:
+@functools.lru_cache(maxsize=2)
+def mean_body_context(dtype: torch.dtype = torch.float32) -> BodyContext:
     """The mean anny body (all phenotypes 0.5): the body every template and style garment wears."""
-    return body_context(np.full(6, 0.5))
+    return body_context(np.full(6, 0.5), dtype)

@@ -25,7 +25,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from garverse.garment.layout import FRONT, PanelTopology
-from garverse.garment.layouts import CATEGORY_DIMS, LayoutDims
+from garverse.core.categories import LayoutDims, TeeProgram, category_spec
 from garverse.garment.measure import BodyMeasurements, Limb, section_frame
 from garverse.geometry.topology import uniform_laplacian
 
@@ -104,7 +104,12 @@ def _arm_top_sign(limb: Limb) -> float:
     return 1.0 if e_side[0, 2] > 0 else -1.0
 
 
-def _tee_targets(topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: dict, category: str):
+def _height(m: BodyMeasurements, anchor: tuple[str, float]) -> float:
+    """z_<name> + offset [m] of an anchor ``(name, offset)`` of a category's program constants."""
+    return getattr(m, f"z_{anchor[0]}") + anchor[1]
+
+
+def _tee_targets(topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: dict, prog: TeeProgram):
     lat = topo.vertex_lattice
     side, r, c = lat[:, 0], lat[:, 1].astype(float), lat[:, 2].astype(float)
     tr, yr, tc, sc, nc = dims.torso_rows, dims.yoke_rows, dims.torso_cols, dims.sleeve_cols, dims.neck_cols
@@ -112,15 +117,9 @@ def _tee_targets(topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: 
     pos = np.zeros((len(lat), 3))
     fixed = np.zeros(len(lat), dtype=bool)
 
-    if category == "top":
-        z_hem = (m.z_waist + 0.02) + s["length"] * ((m.z_hip - 0.12) - (m.z_waist + 0.02))
-        flare, hang = 0.0, 0.7
-    elif category == "coat":
-        z_hem = (m.z_hip - 0.05) + s["length"] * ((m.z_ankle + 0.02) - (m.z_hip - 0.05))
-        flare, hang = s["flare"], 0.9
-    else:  # dress
-        z_hem = (m.z_crotch - 0.04) + s["length"] * ((m.z_ankle - 0.03) - (m.z_crotch - 0.04))
-        flare, hang = s["flare"], 0.0
+    z_short, z_long = _height(m, prog.hem_short), _height(m, prog.hem_long)
+    z_hem = z_short + s["length"] * (z_long - z_short)
+    flare, hang = (s["flare"] if prog.has_flare else 0.0), prog.hang
     ease = s["ease"]
     z_arm = m.z_armpit
 
@@ -129,7 +128,7 @@ def _tee_targets(topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: 
     z = z_hem + (z_arm - z_hem) * (r[torso] / tr)
     # Tops and coats hang straight from the chest (blend ``hang``); dresses follow the body to the
     # hips, then hang. Below the hips every garment clears both legs.
-    z_hang = m.z_hip if category == "dress" else m.z_chest
+    z_hang = getattr(m, f"z_{prog.hang_from}")
     sec_fit = _torso_sections(m, z, ease, z_hang, flare, m.z_hip, 0.0)
     sec_hang = _torso_sections(m, z, ease, z_hang, flare, m.z_hip, 1.0)
     w = np.maximum(hang, np.clip((m.z_hip + 0.02 - z) / 0.1, 0.0, 1.0))[:, None]
@@ -278,13 +277,14 @@ def enforce_clearance(vertices: np.ndarray, faces: np.ndarray, body_vertices: np
 def run_program(topo: PanelTopology, category: str, style: dict[str, float], m: BodyMeasurements,
                 body_vertices: np.ndarray, body_faces: np.ndarray) -> ProgramResult:
     """Style (dict of the category's parameters) -> garment vertices on the given rest body."""
-    dims = CATEGORY_DIMS[category]
+    spec = category_spec(category)
+    dims = spec.layout
     if dims.kind == "tube":
         pos, fixed = _tube_targets(topo, dims, m, style)
     elif dims.kind == "trousers":
         pos, fixed = _trousers_targets(topo, dims, m, style)
     else:
-        pos, fixed = _tee_targets(topo, dims, m, style, category)
+        pos, fixed = _tee_targets(topo, dims, m, style, spec.tee)
     pos = biharmonic_fill(topo.faces, pos, fixed)
     pos = enforce_clearance(pos, topo.faces, body_vertices, body_faces, CLEARANCE_M)
     return ProgramResult(pos, ~fixed)

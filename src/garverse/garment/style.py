@@ -1,6 +1,7 @@
 """Style spaces: one documented parameter vector per category.
 
-Every parameter is a named scalar with a physical or normalised meaning and a range. The garment
+The parameters are data in each category's spec (``garverse.core.categories``). Every parameter
+is a named scalar with a physical or normalised meaning and a range. The garment
 program (``garverse.garment.program``) turns a style vector into vertex positions of the
 category's fixed template topology. Ranges are chosen to span real garments: mini to floor-length
 skirts and dresses, pencil to circle flare, sleeveless to long sleeves, shorts to full trousers,
@@ -13,81 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from garverse.core.categories import Category, validate_category
-
-
-@dataclass(frozen=True)
-class StyleParam:
-    """One style parameter.
-
-    Attributes:
-        name: identifier.
-        low, high: valid range (inclusive).
-        default: the template's value.
-        unit: "m" (metres), "frac" (0..1 normalised along a body measurement) or "1".
-        doc: what it controls.
-    """
-
-    name: str
-    low: float
-    high: float
-    default: float
-    unit: str
-    doc: str
-
-
-def _p(name, low, high, default, unit, doc) -> StyleParam:
-    return StyleParam(name, float(low), float(high), float(default), unit, doc)
-
-
-_LENGTH_SKIRT = "hem height: 0 = mini (4 cm below the crotch) ... 1 = floor (3 cm below the ankle joints)"
-_RISE = "waistline: 0 = low-rise (8 cm above the widest hip) ... 1 = natural waist"
-_FLARE = "hem flare: 0 = pencil (hangs straight from the hips) ... 1 = circle (widens 1 m per metre of length)"
-_SLEEVE_W = "sleeve ease added to the arm's half-widths: 0 = fitted (+8 mm) ... 1 = wide (+5.3 cm), falling straight"
-_NECK_D = "front neckline depth below the neck base [m]"
-_NECK_W = "neck opening half-width beyond the neck's radius + 1 cm [m]"
-
-STYLE_SPACES: dict[str, tuple[StyleParam, ...]] = {
-    "skirt": (
-        _p("length", 0.0, 1.0, 0.35, "frac", _LENGTH_SKIRT),
-        _p("rise", 0.0, 1.0, 0.7, "frac", _RISE),
-        _p("flare", 0.0, 1.0, 0.3, "frac", _FLARE),
-        _p("ease", 0.005, 0.05, 0.015, "m", "looseness at the waist and hips [m]"),
-    ),
-    "pant": (
-        _p("leg_length", 0.0, 1.0, 1.0, "frac", "0 = shorts (hem 6 cm below the crotch) ... 1 = full length (ankle)"),
-        _p("rise", 0.0, 1.0, 0.5, "frac", _RISE),
-        _p("leg_width", 0.0, 1.0, 0.3, "frac", "leg ease: 0 = skinny (+5 mm) ... 1 = wide-leg (+8 cm)"),
-        _p("flare", 0.0, 1.0, 0.1, "frac", "extra widening below the knee: 0 = straight ... 1 = +8 cm bell-bottom"),
-        _p("ease", 0.005, 0.04, 0.012, "m", "looseness at the waist and hips [m]"),
-    ),
-    "top": (
-        _p("length", 0.0, 1.0, 0.6, "frac", "hem height: 0 = cropped (just above the natural waist) ... 1 = tunic (12 cm below the hips)"),
-        _p("ease", 0.01, 0.06, 0.025, "m", "looseness of the body: fitted ... oversized [m]"),
-        _p("sleeve_length", 0.06, 1.0, 0.35, "frac", "sleeve length as a fraction of shoulder-to-wrist: cap ... long"),
-        _p("sleeve_width", 0.0, 1.0, 0.3, "frac", _SLEEVE_W),
-        _p("neck_depth", 0.0, 0.14, 0.04, "m", _NECK_D),
-        _p("neck_width", 0.0, 0.06, 0.01, "m", _NECK_W),
-    ),
-    "coat": (
-        _p("length", 0.0, 1.0, 0.4, "frac", "hem height: 0 = hip (5 cm below the widest hip) ... 1 = ankle"),
-        _p("ease", 0.03, 0.12, 0.05, "m", "looseness of the body: fitted ... oversized [m]"),
-        _p("flare", 0.0, 0.6, 0.1, "frac", _FLARE),
-        _p("sleeve_length", 0.5, 1.0, 0.95, "frac", "sleeve length as a fraction of shoulder-to-wrist"),
-        _p("sleeve_width", 0.2, 1.0, 0.5, "frac", _SLEEVE_W),
-        _p("neck_depth", 0.0, 0.18, 0.05, "m", _NECK_D),
-        _p("neck_width", 0.0, 0.06, 0.02, "m", _NECK_W),
-    ),
-    "dress": (
-        _p("length", 0.0, 1.0, 0.4, "frac", _LENGTH_SKIRT),
-        _p("ease", 0.01, 0.06, 0.02, "m", "looseness of the bodice [m]"),
-        _p("flare", 0.0, 1.0, 0.35, "frac", _FLARE),
-        _p("sleeve_length", 0.0, 1.0, 0.0, "frac", "0 = sleeveless (arm opening at the armhole) ... 1 = long sleeves"),
-        _p("sleeve_width", 0.0, 1.0, 0.2, "frac", _SLEEVE_W),
-        _p("neck_depth", 0.02, 0.2, 0.06, "m", _NECK_D),
-        _p("neck_width", 0.0, 0.06, 0.02, "m", _NECK_W),
-    ),
-}
+from garverse.core.categories import Category, StyleParam, category_spec
 
 
 @dataclass(frozen=True)
@@ -147,5 +74,6 @@ class StyleSpace:
 
 
 def style_space(category: str) -> StyleSpace:
-    cat = validate_category(category)
-    return StyleSpace(cat, STYLE_SPACES[cat])
+    """The style space of ``category`` (its parameters live in the category's spec)."""
+    spec = category_spec(category)
+    return StyleSpace(spec.name, spec.style)

@@ -17,19 +17,20 @@ from pathlib import Path
 
 import numpy as np
 
-from garverse.core.categories import CATEGORIES, Category, validate_category
+from garverse.core.categories import CATEGORIES, Category, category_spec, validate_category
 from garverse.core.garment import BoundaryLoop, GarmentTemplate
 from garverse.core.mesh import TriMesh
 from garverse.garment.layout import PanelTopology, build_topology
-from garverse.garment.layouts import CATEGORY_DIMS, make_layout
+from garverse.garment.layouts import make_layout
 from garverse.garment.style import style_space
 from garverse.geometry.topology import k_ring
 from garverse.io.atomic import atomic_path, write_json
 
 logger = logging.getLogger(__name__)
 
-#: Bumped whenever the garment programs or layouts change the templates.
-TEMPLATE_VERSION = 1
+#: Bumped whenever the garment programs or layouts change the templates (2: continuous collision
+#: push-out and a float64 body, so the build is the same on every CPU).
+TEMPLATE_VERSION = 2
 #: Edge rings around each boundary that form its boundary strip (paper §4.4).
 STRIP_RINGS = 3
 
@@ -66,12 +67,19 @@ def assemble_template(category: Category, vertices: np.ndarray) -> GarmentTempla
 
 
 def build_template(category: str) -> GarmentTemplate:
-    """Run the category's garment program at the default style on the mean rest body."""
+    """Run the category's garment program at the default style on the mean rest body.
+
+    The body is evaluated in float64: the program's clearance pass makes discrete decisions (push a
+    vertex or not, which body face is closest) that turn float32 round-off differences between CPUs
+    (~1e-7 m) into sub-millimetre vertex differences; float64 round-off (~1e-16 m) does not reach
+    them, so the build gives the shipped assets on any machine (to ~1e-12 m)."""
+    import torch
+
     from garverse.garment.program import run_program
     from garverse.garment.bodyfit import mean_body_context
 
     cat = validate_category(category)
-    ctx = mean_body_context()
+    ctx = mean_body_context(torch.float64)
     space = style_space(cat)
     res = run_program(topology(cat), cat, space.as_dict(space.default), ctx.measurements,
                       ctx.vertices_rest, ctx.faces)
@@ -95,7 +103,7 @@ def save_template(template: GarmentTemplate, directory: Path | None = None) -> N
         "num_faces": template.mesh.num_faces,
         "boundaries": {b.name: {"num_vertices": int(len(b.vertex_indices)),
                                 "num_strip_vertices": int(len(b.strip_indices))} for b in template.boundaries},
-        "layout": CATEGORY_DIMS[cat].__dict__,
+        "layout": category_spec(cat).layout.__dict__,
         "style": space.describe(),
         "num_seam_vertices": int(topo.is_seam.sum()),
     }
@@ -123,12 +131,10 @@ def template_metadata(category: str) -> dict:
 
 
 def main() -> None:
-    import torch
+    from garverse.core.compute import configure_threads
 
     logging.basicConfig(level=logging.INFO)
-    # One thread, as in tests and synthesis workers: float32 reductions in anny depend on the
-    # thread count, and the clearance pass can turn 1e-7 differences into sub-millimetre ones.
-    torch.set_num_threads(1)
+    configure_threads()
     for cat in CATEGORIES:
         t = build_template(cat)
         save_template(t)

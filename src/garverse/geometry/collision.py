@@ -34,16 +34,35 @@ def count_inside(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) ->
     return int(inside_mask(points, vertices, faces).sum())
 
 
-def _closest_on_body(points: np.ndarray, v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(distance (N,), closest point (N, 3), outward unit normal of the closest face (N, 3))."""
+#: Below this distance [m] from the surface, the push direction is the closest face's normal.
+DIRECTION_FROM_FACE_BELOW_M = 1e-7
+
+
+def _closest_on_body(points: np.ndarray, v: np.ndarray, f: np.ndarray,
+                     is_inside: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(distance (N,), closest point c (N, 3), outward unit push direction (N, 3)).
+
+    The direction is the gradient of the signed distance: (p - c)/|p - c| outside and (c - p)/|p - c|
+    inside. Unlike the closest *face's* normal it is continuous in p: where the closest point is a
+    body vertex or edge (most points beside a convex part), which of its faces the query returns is
+    decided by round-off, and pushing along that face's normal moved a garment vertex by up to
+    margin * |n1 - n2| (millimetres) between two CPUs. Within ``DIRECTION_FROM_FACE_BELOW_M`` of the
+    surface, where p - c has no direction, the face normal is used.
+    """
     import igl
 
-    d2, face_idx, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(points, dtype=np.float64), v, f)
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    d2, face_idx, closest = igl.point_mesh_squared_distance(p, v, f)
+    closest = np.asarray(closest)
+    dist = np.sqrt(np.asarray(d2))
     face_idx = np.asarray(face_idx, dtype=np.int64)
     tri = v[f[face_idx]]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
-    return np.sqrt(np.asarray(d2)), np.asarray(closest), n
+    away = (p - closest) * np.where(is_inside, -1.0, 1.0)[:, None]
+    far = dist > DIRECTION_FROM_FACE_BELOW_M
+    n[far] = away[far] / dist[far, None]
+    return dist, closest, n
 
 
 def push_out_of_body(
@@ -56,9 +75,10 @@ def push_out_of_body(
 ) -> np.ndarray:
     """Move points that are inside the body onto its surface plus ``margin`` along the surface normal.
 
-    For each inside point p (winding number > 0.5) with closest body point c on face f, the result is
-    ``c + margin · n_f`` where n_f is the outward unit normal of f (faces counter-clockwise seen from
-    outside). Points outside are returned unchanged, even when closer than ``margin``: the simulator's
+    For each inside point p (winding number > 0.5) with closest body point c, the result is
+    ``c + margin · n`` where n is the outward direction of the signed distance's gradient at p
+    ((c - p)/|c - p| inside, (p - c)/|p - c| outside; the closest face's normal on the surface
+    itself), which is continuous in p (see ``_closest_on_body``). Points outside are returned unchanged, even when closer than ``margin``: the simulator's
     contact radius already keeps those off the skin — unless ``clearance`` is given, in which case
     outside points closer than ``clearance`` are moved the same way (used by the garment programs,
     which must keep their ease from the skin). A push-out can land inside another part of the body
@@ -80,14 +100,14 @@ def push_out_of_body(
     for _ in range(max_rounds):
         bad = inside_mask(out, v, f)
         if clearance is not None:
-            dist, closest, normal = _closest_on_body(out, v, f)
+            dist, closest, normal = _closest_on_body(out, v, f, bad)
             bad |= dist < clearance
             idx = np.flatnonzero(bad)
             closest, normal = closest[idx], normal[idx]
         else:
             idx = np.flatnonzero(bad)
             if len(idx):
-                _, closest, normal = _closest_on_body(out[idx], v, f)
+                _, closest, normal = _closest_on_body(out[idx], v, f, bad[idx])
         if len(idx) == 0:
             break
         out[idx] = closest + margin * normal

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -34,36 +36,146 @@ def is_edge_manifold(faces: np.ndarray) -> bool:
     return len(np.unique(d, axis=0)) == len(d)
 
 
-def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+def _half_edge_twins(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(3F, 2) half-edges (:func:`directed_edges` order) and (3F,) index of each one's twin b -> a
+    (-1 where there is none: a boundary half-edge). Raises ``ValueError`` if a half-edge occurs
+    twice (an edge of more than two faces, or two faces wound against each other across an edge),
+    because then "the face on the other side" is not defined."""
+    d = directed_edges(faces)
+    if len(d) == 0:
+        return d, np.zeros(0, dtype=np.int64)
+    n = int(d.max()) + 1
+    key = d[:, 0] * n + d[:, 1]
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    rep = np.flatnonzero(sk[1:] == sk[:-1])
+    if len(rep):
+        a, b = d[order[rep[0]]]
+        raise ValueError(f"half-edge ({a}, {b}) occurs twice: the edge has more than two faces or its faces "
+                         "are wound inconsistently (flipped face or non-orientable surface)")
+    pos = np.searchsorted(sk, d[:, 1] * n + d[:, 0])
+    pos = np.minimum(pos, len(sk) - 1)
+    twin = np.where(sk[pos] == d[:, 1] * n + d[:, 0], order[pos], -1)
+    return d, twin
+
+
+def boundary_loops(faces: np.ndarray, pinched: Literal["raise", "split"] = "raise",
+                   vertices: np.ndarray | None = None) -> list[np.ndarray]:
     """Ordered boundary loops following the face-induced orientation.
 
     A boundary half-edge a -> b is one whose twin b -> a does not exist. Each loop lists vertices
-    so that (loop[i], loop[i+1]) are boundary half-edges. Raises if a boundary vertex has more than
-    one outgoing boundary edge (a pinched, non-manifold boundary).
+    so that (loop[i], loop[i+1]) and (loop[-1], loop[0]) are boundary half-edges; it starts at its
+    smallest vertex index, and loops are sorted by it. Each loop keeps the surface on its left and
+    one hole (a region no face covers) on its right.
+
+    At a *pinched* boundary vertex b (two holes, or a hole and itself, touching at b) the faces around
+    b form k > 1 wedges (fans joined by interior edges), each entered by one boundary half-edge and
+    left by another. The loop that comes in along wedge W's incoming half-edge must go on along the
+    hole it borders, i.e. leave through the *next wedge counter-clockwise* around b (seen from the
+    outside), not through W's own outgoing half-edge (that would join two holes into one loop). For
+    k = 2 the next wedge is simply the other one; for k >= 3 the wedges are ordered by the angle of
+    their incoming edge around b's area-weighted normal, which needs ``vertices``. A walk that then
+    comes back to a vertex it already passed (a hole touching itself, e.g. around two sheets that
+    meet at one vertex) is cut there into simple loops.
+
+    Args:
+        faces: (F, 3) int64, consistently wound (every half-edge at most once).
+        pinched: ``"raise"``: a pinched boundary raises ``ValueError`` (callers that need a manifold
+            boundary, e.g. registration). ``"split"``: resolved as above; every returned loop is
+            simple, and a pinched vertex appears in each loop through it.
+        vertices: (V, 3) float64 positions, only read for vertices where three or more wedges meet.
+    Raises:
+        ValueError: a half-edge occurs twice (see :func:`_half_edge_twins`); ``pinched="raise"`` and
+            the boundary is pinched; three or more wedges meet and ``vertices`` is ``None``.
     """
-    d = directed_edges(faces)
-    keys = set(map(tuple, d.tolist()))
-    nxt: dict[int, int] = {}
-    for a, b in d.tolist():
-        if (b, a) not in keys:
-            if a in nxt:
-                raise ValueError(f"non-manifold boundary at vertex {a}")
-            nxt[a] = b
-    loops = []
-    seen: set[int] = set()
-    for start in sorted(nxt):
-        if start in seen:
+    if pinched not in ("raise", "split"):
+        raise ValueError(f"pinched must be 'raise' or 'split', got {pinched!r}")
+    d, twin = _half_edge_twins(faces)
+    bnd = np.flatnonzero(twin < 0)
+    if len(bnd) == 0:
+        return []
+    heads, counts = np.unique(d[bnd, 1], return_counts=True)
+    if pinched == "raise" and (counts > 1).any():
+        raise ValueError(f"non-manifold boundary at vertex {heads[np.argmax(counts > 1)]}")
+    wedge_out = _wedge_exits(d, twin, bnd)
+    succ = np.full(len(d), -1, dtype=np.int64)
+    succ[bnd] = wedge_out[bnd]
+    for b in heads[counts > 1].tolist():
+        ins = bnd[d[bnd, 1] == b]
+        if len(ins) > 2:
+            ins = ins[_ccw_order(b, d[ins, 0], faces, vertices)]
+        succ[ins] = wedge_out[np.roll(ins, -1)]
+    loops: list[list[int]] = []
+    visited = np.zeros(len(d), dtype=bool)
+    for h0 in bnd.tolist():
+        if visited[h0]:
             continue
-        loop = [start]
-        seen.add(start)
-        v = nxt[start]
-        while v != start:
-            if v in seen or v not in nxt:
-                raise ValueError("boundary edges do not form closed loops")
-            loop.append(v)
-            seen.add(v)
-            v = nxt[v]
-        loops.append(np.asarray(loop, dtype=np.int64))
+        walk, h = [], h0
+        while not visited[h]:
+            visited[h] = True
+            walk.append(int(d[h, 0]))
+            h = int(succ[h])
+        loops.extend(_simple_loops(walk))
+    rolled = [np.roll(np.asarray(lp, dtype=np.int64), -int(np.argmin(lp))) for lp in loops]
+    return sorted(rolled, key=lambda lp: tuple(lp[:2].tolist()))
+
+
+def _wedge_exits(d: np.ndarray, twin: np.ndarray, bnd: np.ndarray) -> np.ndarray:
+    """For each boundary half-edge a -> b (indices ``bnd``), the boundary half-edge leaving b in the
+    same wedge: from its face, turn around b across interior edges until an edge has no twin."""
+    # directed_edges lists edge k of face f at index k F + f; the next half-edge of that face (the
+    # one leaving the head of h) is edge (k + 1) % 3 of f
+    num_faces = len(d) // 3
+    nxt_in_face = (np.arange(len(d)) + num_faces) % len(d)
+    out_of = np.full(len(d), -1, dtype=np.int64)
+    cur = bnd.copy()
+    todo = np.arange(len(bnd))
+    for _ in range(num_faces + 1):  # a turn crosses each face of the fan at most once
+        out = nxt_in_face[cur[todo]]
+        done = twin[out] < 0
+        out_of[bnd[todo[done]]] = out[done]
+        todo = todo[~done]
+        if len(todo) == 0:
+            return out_of
+        cur[todo] = twin[out[~done]]
+    raise ValueError("boundary walk did not terminate (inconsistent half-edge structure)")
+
+
+def _ccw_order(b: int, tails: np.ndarray, faces: np.ndarray, vertices: np.ndarray | None) -> np.ndarray:
+    """Order of the incoming boundary edges tails[i] -> b counter-clockwise around b's area-weighted
+    normal (right-hand rule: seen from the side the normal points to)."""
+    if vertices is None:
+        raise ValueError(f"{len(tails)} boundary wedges meet at vertex {b}: ordering them needs vertex positions")
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    ring = f[(f == b).any(axis=1)]
+    n = np.cross(v[ring[:, 1]] - v[ring[:, 0]], v[ring[:, 2]] - v[ring[:, 0]]).sum(axis=0)
+    n = n / max(float(np.linalg.norm(n)), 1e-300)
+    e = v[tails] - v[b]
+    e = e - np.outer(e @ n, n)
+    ref = e[0]
+    angles = np.arctan2(np.cross(ref, e) @ n, e @ ref)
+    return np.argsort(angles, kind="stable")
+
+
+def _simple_loops(walk: list[int]) -> list[list[int]]:
+    """Cut a closed vertex walk that visits some vertex twice into simple closed loops: a stack of
+    the walk so far; when a vertex already on it comes again, the part since its first visit is a
+    loop (popped, the vertex stays once)."""
+    stack: list[int] = []
+    where: dict[int, int] = {}
+    loops = []
+    for v in walk + [walk[0]]:
+        if v in where:
+            i = where[v]
+            loop = stack[i:]
+            for u in loop[1:]:
+                del where[u]
+            del stack[i + 1:]
+            loops.append(loop)
+        else:
+            where[v] = len(stack)
+            stack.append(v)
     return loops
 
 

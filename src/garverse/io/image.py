@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from garverse.core.visibility import MASK_THRESHOLD
+
 #: Formats we accept (Pillow format names).
 SUPPORTED_FORMATS = ("JPEG", "PNG", "WEBP", "TIFF", "BMP", "MPO")
 #: Shortest side below which no person can be fitted (mediapipe's pose input is 256 px).
@@ -89,7 +91,7 @@ def _to_rgb(im) -> tuple[np.ndarray, np.ndarray | None]:
         a = rgba[..., 3].astype(np.float64) / 255.0
         rgb = rgba[..., :3].astype(np.float64) * a[..., None] + 255.0 * (1.0 - a[..., None])
         if (a < 1.0).any():
-            alpha = a >= 0.5
+            alpha = a >= MASK_THRESHOLD
         return rgb.round().astype(np.uint8), alpha
     return np.asarray(im.convert("RGB")).copy(), None
 

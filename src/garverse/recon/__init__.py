@@ -1,1 +1,1 @@
-"""garverse.recon"""
+"""Reconstruction stage: photo -> body, camera, garment masks (``body_stage``); later the full pipeline."""

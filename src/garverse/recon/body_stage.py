@@ -11,12 +11,14 @@ Output directory (written atomically: complete or absent):
   masks/*.png       upper/lower/full x visible/amodal, original size (0/255)
   overlay.png       photo + landmarks + projected body outline + garment masks (processed size)
   report.json       people found, choice, unseen keypoints, fit energies, timings per step
-  manifest.json     schema, version, config
+  manifest.json     schema, version, config (``BodyStageConfig.from_dict(manifest["config"])``)
+
+File names: ``garverse.io.layout.BODY_OUTPUT_FILES``; typed record, writer and reader:
+``garverse.io.body_output`` (docs/data_contract.md).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import time
@@ -28,8 +30,9 @@ import numpy as np
 
 from garverse.body.fit import FitConfig, FitResult, fit_body
 from garverse.io.image import DEFAULT_MAX_SIDE_PX, LoadedImage, load_image, read_mask
-from garverse.recon.landmark_calibration import load_landmark_offsets
-from garverse.recon.masks import GarmentMasks, garment_masks, masks_from_labels
+from garverse.body.landmark_offsets import load_landmark_offsets
+from garverse.vision.masks import GarmentMasks, garment_masks, masks_from_labels
+from garverse.core.visibility import LANDMARK_SEEN, MASK_THRESHOLD
 
 logger = logging.getLogger(__name__)
 
@@ -46,10 +49,17 @@ class BodyStageConfig:
     landmark_offsets: Literal["none", "calibrated"] = "none"
     """"none": take MediaPipe's landmarks for anny's COCO keypoints; "calibrated": fit them where
     they sit on anny on synthetic renders (the shipped offsets of
-    ``garverse.recon.landmark_calibration``). Not the default: on held-out renders it raises 2D
+    ``garverse.body.landmark_offsets`, trainer `garverse.train.landmark_calibration``). Not the default: on held-out renders it raises 2D
     PCK@0.1 0.837 -> 0.855 but leaves PA-MPJPE as it was (58.3 -> 57.7 mm), and on COCO 785 it
     drops PCK@0.1 0.882 -> 0.647 (COCO's knees and hips are where MediaPipe puts them, not where
     anny's regressor does)."""
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BodyStageConfig":
+        """Inverse of ``dataclasses.asdict`` after a JSON round trip (a body manifest's ``config``)."""
+        from garverse.io.config_dict import dataclass_from_dict
+
+        return dataclass_from_dict(cls, d)
 
 
 @dataclass
@@ -110,7 +120,7 @@ def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageCo
                   garment_mask_path: str | None = None) -> BodyStageResult:
     """Everything but writing. Raises ImageReadError / NoPersonError / ValueError on bad input."""
     from garverse.body.anny_body import get_body
-    from garverse.recon.detect import find_people
+    from garverse.vision.detect import find_people
 
     timings = {}
     t = time.perf_counter()
@@ -131,10 +141,10 @@ def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageCo
         user = read_mask(person_mask_path, image.original_size) > 0
         person_mask = _resize_mask(user, image.size)
     elif image.alpha is not None:
-        person_mask = image.alpha & _largest_component_near(obs.mask >= 0.5, obs.landmark_box) \
-            if (obs.mask >= 0.5).any() else image.alpha
+        person_mask = image.alpha & _largest_component_near(obs.mask >= MASK_THRESHOLD, obs.landmark_box) \
+            if (obs.mask >= MASK_THRESHOLD).any() else image.alpha
     else:
-        person_mask = _largest_component_near(obs.mask >= 0.5, obs.landmark_box)
+        person_mask = _largest_component_near(obs.mask >= MASK_THRESHOLD, obs.landmark_box)
     timings["person_mask"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -198,7 +208,7 @@ def render_overlay(res: BodyStageResult, body_outline: np.ndarray) -> np.ndarray
     cv2.drawContours(img, cs, -1, (255, 255, 0), 2, lineType=cv2.LINE_AA)
     r = max(2, round(max(img.shape[:2]) / 200))
     for p, v in zip(res.keypoints_uv_observed, res.visibility):
-        if v >= 0.5:
+        if v >= LANDMARK_SEEN:
             cv2.circle(img, tuple(np.round(p - 0.5).astype(int)), r + 1, (0, 255, 0), 1, cv2.LINE_AA)
     for p in res.fit.keypoints_uv[:17]:
         if np.isfinite(p).all():
@@ -214,17 +224,24 @@ def camera_in_original_pixels(cam, scale: float, original_size: tuple[int, int])
                              int(original_size[0]), int(original_size[1]), cam.world_to_camera)
 
 
+def body_stage_manifest(config: BodyStageConfig, photo: str | os.PathLike) -> dict:
+    """The ``manifest.json`` of a body output: schema, version, resolved config, input photo."""
+    from garverse.io.config_dict import dataclass_to_dict
+    from garverse.io.manifest import new_manifest
+
+    return new_manifest("body", dataclass_to_dict(config), inputs={"image": str(Path(photo).resolve())})
+
+
 def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
                    config: BodyStageConfig = BodyStageConfig(), person_mask_path: str | None = None,
                    garment_mask_path: str | None = None) -> dict:
     """Process ``path`` and write ``out_dir`` atomically; returns the report dict."""
-    from PIL import Image
-
     from garverse.body.anny_body import get_body
     from garverse.core.mesh import TriMesh
-    from garverse.io.atomic import atomic_dir, write_json
-    from garverse.io.manifest import new_manifest, write_manifest
-    from garverse.io.mesh_io import write_mesh
+    from garverse.io.atomic import atomic_dir
+    from garverse.io.body_output import BodyOutput, GarmentMaskImages, write_body_output, write_body_report
+    from garverse.io.layout import BODY_OUTPUT_FILES
+    from garverse.io.manifest import write_manifest
 
     t0 = time.perf_counter()
     res = process_photo(path, config, person_mask_path, garment_mask_path)
@@ -247,21 +264,19 @@ def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
         "keypoints_uv_fitted_original_px": img.processed_to_original_uv(res.fit.keypoints_uv).tolist(),
     }
     t = time.perf_counter()
+    output = BodyOutput(
+        body=TriMesh(res.fit.vertices_world, body.faces), params=res.fit.params,
+        camera=camera_in_original_pixels(res.fit.camera, img.scale, img.original_size),
+        person_mask=img.mask_to_original(res.person_mask).astype(bool),
+        garment_labels=img.mask_to_original(res.masks.label_image()),
+        garment_masks=GarmentMaskImages(**{k: img.mask_to_original(m).astype(bool)
+                                           for k, m in res.masks.as_dict().items()}),
+        overlay=overlay, report=report)
     with atomic_dir(out_dir) as tmp:
-        write_mesh(tmp / "body.ply", TriMesh(res.fit.vertices_world, body.faces))
-        write_json(tmp / "params.json", res.fit.params.to_dict())
-        write_json(tmp / "camera.json",
-                   camera_in_original_pixels(res.fit.camera, img.scale, img.original_size).to_dict())
-        Image.fromarray(img.mask_to_original(res.person_mask).astype(np.uint8) * 255).save(tmp / "person_mask.png")
-        Image.fromarray(img.mask_to_original(res.masks.label_image())).save(tmp / "masks.png")
-        (tmp / "masks").mkdir()
-        for name, m in res.masks.as_dict().items():
-            Image.fromarray(img.mask_to_original(m).astype(np.uint8) * 255).save(tmp / "masks" / f"{name}.png")
-        Image.fromarray(overlay).save(tmp / "overlay.png")
+        write_body_output(tmp, output)
         res.timings_s["write"] = time.perf_counter() - t
         res.timings_s["total"] = time.perf_counter() - t0
         report["timings_s"] = res.timings_s
-        write_json(tmp / "report.json", report)
-        write_manifest(tmp / "manifest.json", new_manifest(
-            "body", dataclasses.asdict(config), inputs={"image": str(Path(path).resolve())}))
+        write_body_report(tmp, report)
+        write_manifest(tmp / BODY_OUTPUT_FILES.manifest, body_stage_manifest(config, path))
     return report

@@ -4,7 +4,7 @@ from garverse.register.align import Similarity, similarity_from_correspondences
 from garverse.register.boundary import (BoundaryTarget, StripFit, crop_to_cylinder, estimate_band_axis, fit_strip,
                                         rim_curve_from_band)
 from garverse.register.config import (
-    REGISTRATION_PRESETS,
+    REGISTRATION_SCHEDULES,
     BoundaryFitConfig,
     NicpConfig,
     NicpStage,
@@ -22,7 +22,7 @@ from garverse.register.pipeline import (
 )
 
 __all__ = [
-    "REGISTRATION_PRESETS", "BoundaryFitConfig", "BoundaryTarget", "NicpConfig", "NicpResult", "NicpStage",
+    "REGISTRATION_SCHEDULES", "BoundaryFitConfig", "BoundaryTarget", "NicpConfig", "NicpResult", "NicpStage",
     "RegistrationConfig", "RegistrationInputError", "RegistrationResult", "Similarity", "StripFit",
     "boundaries_from_topology", "check_mesh", "crop_to_cylinder", "estimate_band_axis", "fit_strip",
     "match_boundary_targets", "nicp", "register_garment", "registration_config", "rim_curve_from_band",

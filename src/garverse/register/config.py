@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
-from garverse.core.categories import CATEGORIES, Category, validate_category
+from garverse.core.categories import Category, RegistrationSchedule, category_spec
 
 
 @dataclass(frozen=True)
@@ -90,7 +90,7 @@ class NicpConfig:
 
 @dataclass(frozen=True)
 class RegistrationConfig:
-    """Boundary fitting then NICP; one per category in :data:`REGISTRATION_PRESETS`."""
+    """Boundary fitting then NICP; one per schedule in :data:`REGISTRATION_SCHEDULES`."""
 
     boundary: BoundaryFitConfig = field(default_factory=BoundaryFitConfig)
     nicp: NicpConfig = field(default_factory=NicpConfig)
@@ -104,21 +104,23 @@ class RegistrationConfig:
 
 _BASE = RegistrationConfig()
 
-#: Per-category schedules (the supplement: "different weight schedulers for various clothing").
-#: Long, loose garments (dress, coat) start stiffer so the far hem does not fold in before the
-#: landmarks pull it; pants keep a stiffer last stage so the two legs do not swap correspondences.
-REGISTRATION_PRESETS: dict[str, RegistrationConfig] = {
-    "skirt": _BASE,
-    "top": _BASE,
-    "dress": dataclasses.replace(_BASE, nicp=dataclasses.replace(_BASE.nicp, stages=(
-        NicpStage(stiffness=80.0, landmark_weight=10.0),) + _BASE.nicp.stages)),
-    "coat": dataclasses.replace(_BASE, nicp=dataclasses.replace(_BASE.nicp, stages=(
-        NicpStage(stiffness=80.0, landmark_weight=10.0),) + _BASE.nicp.stages)),
-    "pant": dataclasses.replace(_BASE, nicp=dataclasses.replace(_BASE.nicp, stages=_BASE.nicp.stages[:-1] + (
-        NicpStage(stiffness=2.0, landmark_weight=2.0),))),
+_STIFF_START = NicpStage(stiffness=80.0, landmark_weight=10.0)
+_STIFF_END = NicpStage(stiffness=2.0, landmark_weight=2.0)
+
+#: The schedules a category spec names (the supplement: "different weight schedulers for various
+#: clothing"). Long, loose garments (dress, coat) start stiffer so the far hem does not fold in
+#: before the landmarks pull it; pants keep a stiffer last stage so the two legs do not swap
+#: correspondences.
+REGISTRATION_SCHEDULES: dict[str, RegistrationConfig] = {
+    "base": _BASE,
+    "stiff_start": dataclasses.replace(_BASE, nicp=dataclasses.replace(
+        _BASE.nicp, stages=(_STIFF_START,) + _BASE.nicp.stages)),
+    "stiff_end": dataclasses.replace(_BASE, nicp=dataclasses.replace(
+        _BASE.nicp, stages=_BASE.nicp.stages[:-1] + (_STIFF_END,))),
 }
-assert set(REGISTRATION_PRESETS) == set(CATEGORIES)
+assert set(REGISTRATION_SCHEDULES) == set(get_args(RegistrationSchedule))
 
 
 def registration_config(category: Category | str) -> RegistrationConfig:
-    return REGISTRATION_PRESETS[validate_category(category)]
+    """The registration config of ``category`` (the schedule its spec names)."""
+    return REGISTRATION_SCHEDULES[category_spec(category).registration]

@@ -53,7 +53,10 @@ class NicpResult:
     history: list[float] = field(default_factory=list)
 
 
-def _normaliser(vertices: np.ndarray) -> tuple[np.ndarray, float]:
+def normalising_frame(vertices: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre c (3,) = the vertex mean and scale s = the bounding-box diagonal (1 if it is 0) of
+    (V, 3) ``vertices``: x -> (x - c) / s maps them into a frame of unit size around the origin,
+    where the registration's weights and tolerances are defined; x = s x' + c maps back."""
     c = vertices.mean(axis=0)
     s = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     return c, (s if s > 0 else 1.0)
@@ -85,7 +88,7 @@ def nicp(template: TriMesh, target: TriMesh, landmark_indices: np.ndarray, landm
     Returns:
         :class:`NicpResult` in the input frame (no normalisation left over).
     """
-    c, s = _normaliser(template.vertices)
+    c, s = normalising_frame(template.vertices)
     v0 = (template.vertices - c) / s
     tgt = MeshProximity((target.vertices - c) / s, target.faces)
     lm = np.asarray(landmark_indices, dtype=np.int64)

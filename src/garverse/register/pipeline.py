@@ -20,7 +20,7 @@ from garverse.register.align import Similarity, refine_similarity_icp, similarit
 from garverse.geometry.sampling import resample_polyline
 from garverse.register.boundary import BoundaryTarget, StripFit, fit_strip, rim_curve_from_band
 from garverse.register.config import BoundaryFitConfig, RegistrationConfig
-from garverse.register.nicp import NicpResult, _normaliser, nicp
+from garverse.register.nicp import NicpResult, normalising_frame, nicp
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +57,8 @@ def check_mesh(mesh: TriMesh, what: str) -> None:
 
 
 def check_scales(template: TriMesh, target: TriMesh, max_ratio: float) -> None:
-    _, st = _normaliser(template.vertices)
-    _, sm = _normaliser(target.vertices)
+    _, st = normalising_frame(template.vertices)
+    _, sm = normalising_frame(target.vertices)
     ratio = max(st, sm) / max(min(st, sm), 1e-12)
     if ratio > max_ratio:
         raise RegistrationInputError(
@@ -173,7 +173,7 @@ def _resolve_band_targets(boundary_targets: Mapping[str, BoundaryTarget], loops:
 def _fit_strips(vertices: np.ndarray, faces: np.ndarray, loops: Sequence[BoundaryLoop],
                 targets: Mapping[str, BoundaryTarget], rims: dict, config: BoundaryFitConfig) -> list[StripFit]:
     """Fit every strip in the normalised frame of ``vertices``; results in the input frame."""
-    c, s = _normaliser(vertices)
+    c, s = normalising_frame(vertices)
     v_n = (vertices - c) / s
     strips = []
     for b in loops:

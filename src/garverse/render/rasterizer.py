@@ -10,6 +10,12 @@ Conventions follow docs/conventions.md exactly: OpenCV camera frame (+x right, +
 pixel (col i, row j) sampled at its centre (i + 0.5, j + 0.5), depth = camera z in metres (0 where
 empty), normals unit in the camera frame and turned toward the camera (n . p_camera < 0 for the
 visible side). The OpenCV -> GL conversion happens only in :func:`opencv_to_gl_projection`.
+
+``layer="farthest"`` renders the last surface along each pixel-centre ray instead of the first
+(the back layer of a garment, as PIFuHD / ICON back normal maps): GL reverses its depth test, ray
+casting keeps the largest of all intersections (``RaycastingScene.list_intersections``); both use
+the same rays as the ordinary render, so front and back maps are pixel-aligned, and the back
+layer's normals are turned away from the camera (as a viewer behind the object would see them).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from typing import Literal, Sequence
 import numpy as np
 
 from garverse.core.camera import PerspectiveCamera
+from garverse.core.extras import require_extra
 from garverse.core.mesh import TriMesh
 from garverse.geometry.normals import face_normals, vertex_normals
 
@@ -30,6 +37,10 @@ logger = logging.getLogger(__name__)
 
 Backend = Literal["auto", "gl", "raycast"]
 NormalMode = Literal["smooth", "flat"]
+DepthLayer = Literal["nearest", "farthest"]
+"""Which surface along each pixel ray a render keeps: "nearest" is the ordinary (front) render;
+"farthest" keeps the last surface along the ray (the back layer of a closed or layered object)
+and turns its normal *away* from the camera, as a viewer behind the object would see it."""
 
 #: Label map values (docs/rendering.md): background, body, the target garment, and other garments
 #: worn with it (3, 4, ... in the order given).
@@ -77,13 +88,17 @@ class LabelledMesh:
 class GBuffer:
     """Per-pixel result of one render. Shapes (H, W[, 3]); rows top to bottom (image order).
 
+    The surface of a pixel is the nearest along its ray, or the farthest for a
+    ``layer="farthest"`` render (see :func:`render_gbuffer`), whose viewer looks from behind.
+
     Attributes:
         depth: float32 camera-frame z, metres; 0 where no surface.
         points_camera: (H, W, 3) float32 camera-frame surface points (the pixel-centre ray scaled
             to ``depth``), metres; 0 where empty.
         normals_camera: (H, W, 3) float32 unit normals in the camera frame (OpenCV axes), turned
-            toward the camera when the back of a face is seen; 0 where empty.
-        is_backface: bool, True where the visible side is the back (inside) of a face.
+            toward the viewer (the camera; for the farthest layer, away from it) when the viewer
+            sees the back of a face; 0 where empty.
+        is_backface: bool, True where the side the viewer sees is the back (inside) of a face.
         labels: int32 label of the visible mesh; 0 background.
         mesh_index: int32 index into the input mesh list; -1 where empty.
         face_index: int32 face index within that mesh; -1 where empty.
@@ -172,6 +187,7 @@ _FRAGMENT_SHADER = """
 #version 330
 uniform float u_label;
 uniform float u_mesh_index;
+uniform float u_view_sign;  // +1: nearest layer (viewer at the camera); -1: farthest (viewer behind)
 in vec3 v_pos;
 in vec3 v_normal;
 // Two float attachments cleared to 0, so empty pixels decode to depth 0, label 0, ids -1.
@@ -180,11 +196,13 @@ layout(location = 0) out vec4 out_ids;      // camera z, label, mesh index + 1, 
 layout(location = 1) out vec4 out_normal;   // xyz camera-facing normal, w = is_backface
 void main() {
     // front_face is set to CW (see opencv_to_gl_projection), so gl_FrontFacing means the outward
-    // side of the face is toward the camera.
+    // side of the face is toward the camera. The viewer of the farthest layer looks from behind
+    // (along +z), so for it the outward side shows when the face is *not* front facing.
+    bool outside_seen = (u_view_sign > 0.0) ? gl_FrontFacing : !gl_FrontFacing;
     vec3 n = normalize(v_normal);
-    if (!gl_FrontFacing) n = -n;
+    if (!outside_seen) n = -n;
     out_ids = vec4(v_pos.z, u_label, u_mesh_index + 1.0, float(gl_PrimitiveID) + 1.0);
-    out_normal = vec4(n, gl_FrontFacing ? 0.0 : 1.0);
+    out_normal = vec4(n, outside_seen ? 0.0 : 1.0);
 }
 """
 
@@ -193,7 +211,7 @@ class _GLState:
     """One EGL context per process (a context does not survive fork), its program and framebuffers."""
 
     def __init__(self) -> None:
-        import moderngl  # heavy/optional: imported where used
+        moderngl = require_extra("moderngl", "dataset")  # heavy/optional: imported where used
 
         self.moderngl = moderngl
         self.ctx = moderngl.create_standalone_context(backend="egl")
@@ -272,7 +290,8 @@ def _corner_array(lm: LabelledMesh, camera: PerspectiveCamera, mode: NormalMode)
     return out
 
 
-def _render_gl(meshes: Sequence[LabelledMesh], camera: PerspectiveCamera, mode: NormalMode) -> GBuffer:
+def _render_gl(meshes: Sequence[LabelledMesh], camera: PerspectiveCamera, mode: NormalMode,
+               layer: DepthLayer = "nearest") -> GBuffer:
     st = _gl_state()
     ctx, prog = st.ctx, st.program
     w, h = camera.width, camera.height
@@ -281,10 +300,15 @@ def _render_gl(meshes: Sequence[LabelledMesh], camera: PerspectiveCamera, mode: 
     ctx.enable(st.moderngl.DEPTH_TEST)
     ctx.disable(st.moderngl.CULL_FACE)
     ctx.front_face = "cw"
+    # The farthest layer reverses the depth test (keep the largest window depth, cleared to 0):
+    # the same rays and pixel centres as the ordinary render, the last fragment along each.
+    farthest = layer == "farthest"
+    ctx.depth_func = ">" if farthest else "<"
     # Float attachments clear to (0, 0, 0, 0) exactly; ids are decoded with w/coverage below.
-    fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+    fbo.clear(0.0, 0.0, 0.0, 0.0, depth=0.0 if farthest else 1.0)
     near, far = _near_far(meshes, camera)
     prog["u_proj"].write(opencv_to_gl_projection(camera, near, far).T.astype(np.float32).tobytes())
+    prog["u_view_sign"].value = -1.0 if farthest else 1.0
     for k, lm in enumerate(meshes):
         if lm.mesh.num_faces == 0:
             continue
@@ -339,7 +363,28 @@ def _pixel_rays_camera_f32(camera: PerspectiveCamera) -> np.ndarray:
     return _rays_cached(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
 
 
-def _render_raycast(meshes: Sequence[LabelledMesh], camera: PerspectiveCamera, mode: NormalMode) -> GBuffer:
+def _farthest_hits(scene, rays: np.ndarray) -> dict[str, np.ndarray]:
+    """The last intersection along each ray, in ``RaycastingScene.cast_rays``' output format."""
+    import open3d as o3d
+
+    hits = {k: v.numpy() for k, v in scene.list_intersections(o3d.core.Tensor(rays)).items()
+            if k != "ray_splits"}
+    n = len(rays)
+    out = {"t_hit": np.full(n, np.inf, np.float32), "geometry_ids": np.zeros(n, np.uint32),
+           "primitive_ids": np.zeros(n, np.uint32), "primitive_uvs": np.zeros((n, 2), np.float32)}
+    if hits["t_hit"].size:
+        # Sorted by ray, then t: the last entry of each ray's run is its farthest hit.
+        order = np.lexsort((hits["t_hit"], hits["ray_ids"]))
+        ray = hits["ray_ids"][order]
+        last = order[np.r_[ray[1:] != ray[:-1], True]]
+        rid = hits["ray_ids"][last]
+        for k in out:
+            out[k][rid] = hits[k][last]
+    return out
+
+
+def _render_raycast(meshes: Sequence[LabelledMesh], camera: PerspectiveCamera, mode: NormalMode,
+                    layer: DepthLayer = "nearest") -> GBuffer:
     import open3d as o3d  # heavy/optional: imported where used
 
     h, w = camera.height, camera.width
@@ -355,12 +400,17 @@ def _render_raycast(meshes: Sequence[LabelledMesh], camera: PerspectiveCamera, m
         geom_to_mesh[int(gid)] = k
     d = pixel_rays_camera(camera).reshape(-1, 3)
     rays = np.concatenate([np.zeros_like(d), d], axis=1).astype(np.float32)
-    hit = scene.cast_rays(o3d.core.Tensor(rays))
-    t = hit["t_hit"].numpy().astype(np.float64)
+    if layer == "farthest":
+        hit = _farthest_hits(scene, rays)
+    else:
+        hit = {k: v.numpy() for k, v in scene.cast_rays(o3d.core.Tensor(rays)).items()}
+    t = hit["t_hit"].astype(np.float64)
     covered = np.isfinite(t)
-    gids = hit["geometry_ids"].numpy()
-    prim = hit["primitive_ids"].numpy().astype(np.int64)
-    bary = hit["primitive_uvs"].numpy().astype(np.float64)  # weights of vertices 1 and 2
+    gids = hit["geometry_ids"]
+    prim = hit["primitive_ids"].astype(np.int64)
+    bary = hit["primitive_uvs"].astype(np.float64)  # weights of vertices 1 and 2
+    # +1: the viewer looks along the rays (nearest layer); -1: from behind, against them.
+    view_sign = -1.0 if layer == "farthest" else 1.0
 
     n_pix = h * w
     mesh_index = np.full(n_pix, -1, np.int32)
@@ -388,8 +438,8 @@ def _render_raycast(meshes: Sequence[LabelledMesh], camera: PerspectiveCamera, m
             n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
         else:
             n = fn_cam
-        # Back face: the geometric normal points away from the viewer (along the ray).
-        is_back = np.einsum("ij,ij->i", fn_cam, d[sel]) > 0.0
+        # Back face: the geometric normal points away from the viewer (along its viewing direction).
+        is_back = view_sign * np.einsum("ij,ij->i", fn_cam, d[sel]) > 0.0
         n[is_back] *= -1.0
         normals[sel] = n
         back[sel] = is_back
@@ -404,7 +454,8 @@ def _render_raycast(meshes: Sequence[LabelledMesh], camera: PerspectiveCamera, m
 
 
 def render_gbuffer(meshes: Sequence[LabelledMesh], camera: PerspectiveCamera,
-                   normal_mode: NormalMode = "smooth", backend: Backend = "auto") -> GBuffer:
+                   normal_mode: NormalMode = "smooth", backend: Backend = "auto",
+                   layer: DepthLayer = "nearest") -> GBuffer:
     """Render depth, camera-frame normals, labels, mesh and face ids of ``meshes`` (exact, no AA).
 
     Args:
@@ -412,11 +463,19 @@ def render_gbuffer(meshes: Sequence[LabelledMesh], camera: PerspectiveCamera,
         camera: OpenCV pinhole camera; output maps are (camera.height, camera.width).
         normal_mode: "smooth" interpolates area-weighted vertex normals; "flat" uses face normals.
         backend: "gl" (EGL), "raycast" (open3d), or "auto" (gl when available, else raycast).
+        layer: "nearest" (default) keeps the first surface along each pixel-centre ray, normals
+            turned toward the camera. "farthest" keeps the last one (GL: reversed depth test;
+            ray casting: the largest of all intersections), normals turned *away* from the camera
+            (``n . ray >= 0`` for flat normals) and ``is_backface`` meaning the side a viewer
+            behind it sees is the inside of the face. Where a ray meets one surface only, both
+            layers hold it (with opposite normals).
     """
     if backend == "auto":
         backend = "gl" if gl_available() else "raycast"
+    if layer not in ("nearest", "farthest"):
+        raise ValueError(f"unknown depth layer {layer!r}")
     if backend == "gl":
-        return _render_gl(meshes, camera, normal_mode)
+        return _render_gl(meshes, camera, normal_mode, layer)
     if backend == "raycast":
-        return _render_raycast(meshes, camera, normal_mode)
+        return _render_raycast(meshes, camera, normal_mode, layer)
     raise ValueError(f"unknown backend {backend!r}")

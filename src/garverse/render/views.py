@@ -2,31 +2,31 @@
 
 A render set holds, for one camera: the full scene (body + target garment + other garments) as an
 exact G-buffer (depth, camera-frame normals, labels, face ids, back-face flags), the target garment
-rendered alone (its amodal mask and normals), the visible and amodal garment masks, and a shaded
-colour image with randomised appearance. Label values are those of
+rendered alone (its amodal mask; depth and normals of its front and back layers), the visible and
+amodal garment masks, and a shaded colour image with randomised appearance. Label values are those of
 :mod:`garverse.render.rasterizer`: 0 background, 1 body, 2 target garment, 3+ other garments.
 """
 
 from __future__ import annotations
 
-import io
 import os
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 from garverse.core.camera import PerspectiveCamera
 from garverse.core.mesh import TriMesh
-from garverse.io.atomic import atomic_path, write_json
+from garverse.io.render_view import (RENDER_SET_SCHEMA_VERSION, RenderView, normals_to_rgb8,  # noqa: F401
+                                     rgb8_to_normals, write_render_view)
 from garverse.render.appearance import AppearanceConfig, render_colour_image, sample_appearance
-from garverse.render.preview import save_png
-from garverse.render.rasterizer import (LABEL_BODY, LABEL_OTHER_GARMENT_FIRST, LABEL_TARGET_GARMENT,
-                                        Backend, GBuffer, LabelledMesh, NormalMode, render_gbuffer)
+from garverse.render.rasterizer import (LABEL_BACKGROUND, LABEL_BODY, LABEL_OTHER_GARMENT_FIRST,
+                                        LABEL_TARGET_GARMENT, Backend, GBuffer, LabelledMesh, NormalMode,
+                                        render_gbuffer)
 
-#: Version of the on-disk render-set layout written by :func:`save_render_set`.
-RENDER_SET_SCHEMA_VERSION = 1
+#: Label values written into render.json (docs/rendering.md).
+LABEL_LEGEND = {"background": LABEL_BACKGROUND, "body": LABEL_BODY, "target_garment": LABEL_TARGET_GARMENT,
+                "other_garments_from": LABEL_OTHER_GARMENT_FIRST}
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,9 @@ class RenderSet:
     Attributes:
         camera: the camera (intrinsics, world_to_camera).
         full: G-buffer of all meshes: full-figure depth / normals, label map, face ids.
-        garment: G-buffer of the target garment alone (amodal).
+        garment: G-buffer of the target garment alone (amodal), nearest surface (front layer).
+        garment_back: G-buffer of the target garment alone, farthest surface along each ray (back
+            layer; ``render_gbuffer(..., layer="farthest")``: normals turned away from the camera).
         image: (H, W, 3) uint8 sRGB shaded colour image.
         appearance: JSON-able parameters that reproduce ``image`` (see render.appearance).
     """
@@ -56,6 +58,7 @@ class RenderSet:
     camera: PerspectiveCamera
     full: GBuffer
     garment: GBuffer
+    garment_back: GBuffer
     image: np.ndarray
     appearance: dict
 
@@ -73,6 +76,12 @@ class RenderSet:
     def normals_garment_camera(self) -> np.ndarray:
         """(H, W, 3) float32 camera-frame normals of the garment alone (amodal), 0 outside it."""
         return self.garment.normals_camera
+
+    @property
+    def normals_garment_back_camera(self) -> np.ndarray:
+        """(H, W, 3) float32 camera-frame normals of the garment's back layer, turned away from the
+        camera, 0 outside the amodal mask."""
+        return self.garment_back.normals_camera
 
     @property
     def normals_full_camera(self) -> np.ndarray:
@@ -102,76 +111,32 @@ def render_sample(target_garment: TriMesh, body: TriMesh | None, other_garments:
     meshes = scene_meshes(target_garment, body, other_garments)
     full = render_gbuffer(meshes, camera, config.normal_mode, config.backend)
     garment = render_gbuffer(meshes[:1], camera, config.normal_mode, config.backend)
+    garment_back = render_gbuffer(meshes[:1], camera, config.normal_mode, config.backend, layer="farthest")
     appearance = sample_appearance(rng, [m.label for m in meshes], config.appearance)
     image = render_colour_image(meshes, camera, appearance, config.backend)
-    return RenderSet(camera=camera, full=full, garment=garment, image=image, appearance=appearance)
+    return RenderSet(camera=camera, full=full, garment=garment, garment_back=garment_back, image=image,
+                     appearance=appearance)
 
 
-def normals_to_rgb8(normals: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """(H, W, 3) unit normals -> uint8 ``round((n + 1) / 2 * 255)`` (docs/conventions.md);
-    pixels outside ``mask`` are (0, 0, 0), which no unit normal encodes to."""
-    enc = np.rint((np.clip(normals, -1.0, 1.0) + 1.0) * 0.5 * 255.0).astype(np.uint8)
-    return np.where(mask[..., None], enc, 0).astype(np.uint8)
-
-
-def rgb8_to_normals(rgb: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`normals_to_rgb8` up to quantisation (renormalised); 0 where (0, 0, 0)."""
-    n = rgb.astype(np.float64) / 255.0 * 2.0 - 1.0
-    valid = rgb.any(axis=-1, keepdims=True)
-    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    return np.where(valid, n, 0.0)
-
-
-#: Files of a saved render set (names are part of the schema).
-RENDER_SET_FILES = {
-    "image": "image.png",
-    "normals_full": "normals_full.png",
-    "normals_garment": "normals_garment.png",
-    "mask_visible": "mask_visible.png",
-    "mask_amodal": "mask_amodal.png",
-    "labels": "labels.png",
-    "arrays": "maps.npz",
-    "meta": "render.json",
-}
+def to_render_view(render_set: RenderSet) -> RenderView:
+    """The data-contract record of a render set (:class:`garverse.io.render_view.RenderView`)."""
+    rs = render_set
+    return RenderView(
+        camera=rs.camera, image=rs.image, depth=rs.full.depth, normals_full=rs.full.normals_camera,
+        is_backface=rs.full.is_backface, labels=np.clip(rs.full.labels, 0, 255).astype(np.uint8),
+        face_index=rs.full.face_index, mesh_index=rs.full.mesh_index.astype(np.int8),
+        mask_visible=rs.mask_visible, mask_amodal=rs.mask_amodal,
+        depth_garment_front=rs.garment.depth, normals_garment_front=rs.garment.normals_camera,
+        is_backface_garment_front=rs.garment.is_backface,
+        depth_garment_back=rs.garment_back.depth, normals_garment_back=rs.garment_back.normals_camera,
+        is_backface_garment_back=rs.garment_back.is_backface,
+        appearance=rs.appearance, label_legend=LABEL_LEGEND)
 
 
 def save_render_set(directory: str | os.PathLike, render_set: RenderSet) -> dict[str, str]:
     """Write a render set into ``directory`` (each file atomically); returns {key: file name}.
 
-    PNGs: colour image (RGB), normal maps (8-bit encoding above, full figure and garment alone),
-    masks (0 / 255), label map (raw label values, uint8). NPZ (float32 unless stated): ``depth``,
-    ``depth_garment``, ``normals_full``, ``normals_garment``, ``labels`` (uint8),
-    ``is_backface`` (bool), ``face_index`` (int32, -1 empty; index within the mesh of
-    ``mesh_index``), ``mesh_index`` (int8; 0 target garment, 1 body, then other garments).
-    JSON: schema version, camera intrinsics/extrinsics, label legend, appearance.
+    The files and their contents are those of :func:`garverse.io.render_view.write_render_view`
+    (names in :data:`garverse.io.layout.RENDER_SET_FILES`; docs/data_contract.md).
     """
-    d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
-    rs = render_set
-    f = RENDER_SET_FILES
-    save_png(d / f["image"], rs.image)
-    save_png(d / f["normals_full"], normals_to_rgb8(rs.full.normals_camera, rs.full.is_foreground))
-    save_png(d / f["normals_garment"], normals_to_rgb8(rs.garment.normals_camera, rs.mask_amodal))
-    save_png(d / f["mask_visible"], rs.mask_visible.astype(np.uint8) * 255)
-    save_png(d / f["mask_amodal"], rs.mask_amodal.astype(np.uint8) * 255)
-    labels8 = np.clip(rs.full.labels, 0, 255).astype(np.uint8)
-    save_png(d / f["labels"], labels8)
-    buf = io.BytesIO()
-    np.savez_compressed(
-        buf, depth=rs.full.depth, depth_garment=rs.garment.depth,
-        normals_full=rs.full.normals_camera, normals_garment=rs.garment.normals_camera,
-        labels=labels8, is_backface=rs.full.is_backface, face_index=rs.full.face_index,
-        mesh_index=rs.full.mesh_index.astype(np.int8))
-    with atomic_path(d / f["arrays"]) as tmp:
-        tmp.write_bytes(buf.getvalue())
-    write_json(d / f["meta"], {
-        "schema_version": RENDER_SET_SCHEMA_VERSION,
-        "camera": rs.camera.to_dict(),
-        "image_size": [rs.camera.width, rs.camera.height],
-        "labels": {"background": 0, "body": LABEL_BODY, "target_garment": LABEL_TARGET_GARMENT,
-                   "other_garments_from": LABEL_OTHER_GARMENT_FIRST},
-        "normal_encoding": "png: round((n + 1) / 2 * 255), camera frame (OpenCV), (0,0,0) = empty",
-        "files": dict(f),
-        "appearance": rs.appearance,
-    })
-    return dict(f)
+    return write_render_view(directory, to_render_view(render_set))

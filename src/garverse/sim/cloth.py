@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from garverse.core.extras import require_extra
 from garverse.core.mesh import TriMesh
 from garverse.sim.config import SimConfig
 
@@ -136,7 +137,7 @@ class ClothSimulator:
         seed: int = 0,
     ) -> None:
         wp = _init_warp()
-        import newton
+        newton = require_extra("newton", "dataset")
 
         t0 = time.perf_counter()
         self.config = config

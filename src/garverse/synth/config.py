@@ -4,10 +4,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+from garverse.body.phenotypes import ADULTS, PhenotypeRanges
 from garverse.core.categories import CATEGORIES, validate_category
+from garverse.io.config_dict import dataclass_from_dict
+from garverse.io.layout import DATABASES  # noqa: F401  (re-exported: the databases, in build order)
+from garverse.render.appearance import AppearanceConfig
+from garverse.render.cameras import CameraConfig
 from garverse.sim.config import DEFORM_FAST, DRAPE_FAST, TEST, WRINKLE_FAST, SimConfig
 
-DATABASES = ("style", "detail", "deformation", "fine")
+#: Version of the synthesis manifest's content (``synth_schema_version`` in every synth manifest).
+#: 2: the config gained ``camera`` (which now holds the render size; ``image_size`` was a field)
+#: and ``appearance``; render views gained the garment's back layer (render-set schema 2).
+SYNTH_SCHEMA_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -37,8 +45,11 @@ class SynthConfig:
     """Worker processes (one simulation per process; warp's CPU kernels are single-threaded)."""
     renders_per_sample: int = 2
     """Random camera views rendered per fine sample."""
-    image_size: int = 512
-    """Render width = height, pixels."""
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    """Distribution of the render cameras, and the render size (``width`` = ``height``, pixels; the
+    one place it is set: :meth:`with_image_size`, :attr:`image_size`)."""
+    appearance: AppearanceConfig = field(default_factory=AppearanceConfig)
+    """Distribution of the colour images' appearance (materials, patterns, lights, backgrounds)."""
     styles_per_interpolation: int = 2
     """Style garments mixed into each M_C (random convex weights)."""
     test_fraction: float = 0.2
@@ -51,6 +62,8 @@ class SynthConfig:
     """Body keyframes from rest to the target pose in a deformation simulation."""
     with_other_garments: bool = True
     """Render fine samples with a garment of a complementary category worn with them."""
+    phenotypes: PhenotypeRanges = ADULTS
+    """Ranges of the sampled bodies' anny phenotypes (deformation database)."""
     drape: SimConfig = field(default_factory=lambda: DRAPE_FAST)
     deform: SimConfig = field(default_factory=lambda: DEFORM_FAST)
     wrinkle: SimConfig = field(default_factory=lambda: WRINKLE_FAST)
@@ -66,8 +79,24 @@ class SynthConfig:
             raise ValueError(f"workers must be positive, got {self.workers}")
         if not 0.0 < self.test_fraction < 1.0:
             raise ValueError("test_fraction must be in (0, 1)")
-        if self.renders_per_sample < 0 or self.image_size < 32:
+        if self.renders_per_sample < 0 or self.camera.width < 32:
             raise ValueError("renders_per_sample must be >= 0 and image_size >= 32")
+        if self.camera.width != self.camera.height:
+            raise ValueError(f"renders are square: camera width {self.camera.width} != height {self.camera.height}")
+
+    @property
+    def image_size(self) -> int:
+        """Render width = height, pixels (from :attr:`camera`)."""
+        return self.camera.width
+
+    def with_image_size(self, size: int) -> "SynthConfig":
+        """The same config rendering ``size`` x ``size`` images."""
+        return replace(self, camera=replace(self.camera, width=int(size), height=int(size)))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SynthConfig":
+        """Inverse of ``dataclasses.asdict`` after a JSON round trip (a manifest's ``config``)."""
+        return dataclass_from_dict(cls, d)
 
     def count(self, database: str) -> int:
         if database == "fine":
@@ -82,7 +111,7 @@ class SynthConfig:
 DEFAULT = SynthConfig()
 
 #: Small enough for tests and the README's quick run: 2 fine samples per category, tiny sims.
-MINI = replace(DEFAULT, num_fine=2, min_style=2, renders_per_sample=1, image_size=128,
-               detail_smoothing_iterations=20, drape=TEST, deform=TEST, wrinkle=TEST)
+MINI = replace(DEFAULT, num_fine=2, min_style=2, renders_per_sample=1, detail_smoothing_iterations=20,
+               drape=TEST, deform=TEST, wrinkle=TEST).with_image_size(128)
 
 PRESETS: dict[str, SynthConfig] = {"default": DEFAULT, "mini": MINI}

@@ -5,12 +5,13 @@ own seed from (seed, database, category, index), writes its item directory atomi
 the item's manifest record. Items only read items of *earlier* databases (style -> detail,
 deformation -> fine), so the runner schedules them in that order.
 
-Item directories: ``<root>/<database>/<category>/<index:05d>/`` with ``item.json`` written last.
+Item directories: ``<root>/<database>/<category>/<index:05d>/`` with ``item.json`` written last;
+file names, typed records and their writers and readers are the data contract's
+(:mod:`garverse.io.layout`, :mod:`garverse.io.synth_items`, docs/data_contract.md).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
@@ -19,44 +20,39 @@ import numpy as np
 import torch
 
 from garverse.core.body import BodyParams
-from garverse.core.categories import CATEGORIES
+from garverse.body.phenotypes import sample_phenotypes
+from garverse.core.categories import category_spec
 from garverse.core.mesh import TriMesh
-from garverse.garment.bodyfit import BodyContext, body_context, mean_body_context
-from garverse.garment.program import enforce_clearance, run_program
-from garverse.garment.skinning import SkinningTransfer, transfer_skinning
+from garverse.garment.bodyfit import body_context, mean_body_context
+from garverse.garment import compose
+from garverse.garment.posing import pose_garment, resolve_collisions, transfer_to_body
+from garverse.garment.program import run_program
+from garverse.garment.skinning import transfer_skinning
 from garverse.garment.style import style_space
 from garverse.garment.templates import get_template, topology
-from garverse.io.atomic import atomic_dir, write_json
-from garverse.io.mesh_io import read_mesh, write_mesh
-from garverse.synth import compose
+from garverse.io.atomic import atomic_dir
+from garverse.io.layout import DEFORMATION_FILES, DETAIL_FILES, FINE_FILES, ITEM_RECORD, STYLE_FILES, item_dir
+from garverse.io.mesh_io import read_mesh
+from garverse.io.records import read_body_params_file
+from garverse.io.synth_items import (DeformationItem, DetailItem, FineItem, FineSources, StyleItem,
+                                     read_item_record, write_deformation_item, write_detail_item,
+                                     write_fine_item, write_style_item)
 from garverse.synth.config import DATABASES, SynthConfig
 
 logger = logging.getLogger(__name__)
 
-#: Phenotype ranges of sampled bodies (adults: anny age 0.5 is ~25 years).
-PHENOTYPE_RANGES = {
-    "gender": (0.0, 1.0), "age": (0.45, 0.9), "muscle": (0.2, 0.8),
-    "weight": (0.2, 0.85), "height": (0.15, 0.9), "proportions": (0.3, 0.7),
-}
-#: Garment of another category worn with each category in the renders (None: worn alone).
-COMPANION = {"skirt": "top", "pant": "top", "top": "pant", "coat": "pant", "dress": None}
-
-
 def item_seed(config: SynthConfig, database: str, category: str, index: int) -> np.random.SeedSequence:
-    """Independent of worker count and scheduling order."""
-    return np.random.SeedSequence([config.seed, DATABASES.index(database), CATEGORIES.index(category), index])
-
-
-def item_dir(root: Path, database: str, category: str, index: int) -> Path:
-    return Path(root) / database / category / f"{index:05d}"
+    """Independent of worker count and scheduling order, and of the order categories are listed in
+    (the category's stable class id, not its position)."""
+    return np.random.SeedSequence([config.seed, DATABASES.index(database), category_spec(category).class_id, index])
 
 
 def is_done(root: Path, database: str, category: str, index: int) -> bool:
-    return (item_dir(root, database, category, index) / "item.json").is_file()
+    return (item_dir(root, database, category, index) / ITEM_RECORD).is_file()
 
 
 def read_record(root: Path, database: str, category: str, index: int) -> dict:
-    return json.loads((item_dir(root, database, category, index) / "item.json").read_text())
+    return read_item_record(item_dir(root, database, category, index), database)
 
 
 def _pinned(category: str) -> np.ndarray:
@@ -64,10 +60,10 @@ def _pinned(category: str) -> np.ndarray:
     return get_template(category).boundaries[0].vertex_indices
 
 
-def _finish(tmp: Path, record: dict, t0: float) -> dict:
-    record["wall_time_s"] = round(time.perf_counter() - t0, 3)
-    write_json(tmp / "item.json", record)
-    return record
+def _provenance(ss: np.random.SeedSequence, t0: float, **extra) -> dict:
+    """Record fields beside the item's data: its seed, statistics, and wall time so far."""
+    return {"seed_entropy": ss.entropy, "spawn_key": list(ss.spawn_key), **extra,
+            "wall_time_s": round(time.perf_counter() - t0, 3)}
 
 
 def make_style_item(config: SynthConfig, category: str, index: int, root: Path) -> dict:
@@ -85,15 +81,10 @@ def make_style_item(config: SynthConfig, category: str, index: int, root: Path) 
     faces = topology(category).faces
     sim = drape(TriMesh(prog.vertices, faces), ctx.vertices_rest, ctx.faces, _pinned(category), config.drape,
                 seed=int(rng.integers(2**31)))
+    item = StyleItem(category, index, TriMesh(sim.vertices, faces), TriMesh(prog.vertices, faces),
+                     space.as_dict(style))
     with atomic_dir(item_dir(root, "style", category, index)) as tmp:
-        write_mesh(tmp / "garment.ply", TriMesh(sim.vertices, faces))
-        write_mesh(tmp / "program.ply", TriMesh(prog.vertices, faces))
-        return _finish(tmp, {
-            "database": "style", "category": category, "index": index, "seed_entropy": ss.entropy,
-            "spawn_key": list(ss.spawn_key), "style": space.as_dict(style),
-            "files": {"garment": "garment.ply", "program": "program.ply"},
-            "sim": _sim_stats(sim),
-        }, t0)
+        return write_style_item(tmp, item, _provenance(ss, t0, sim=_sim_stats(sim)))
 
 
 def _sim_stats(sim) -> dict:
@@ -101,8 +92,9 @@ def _sim_stats(sim) -> dict:
             "max_stretch": float(sim.max_stretch), "num_inside_body": int(sim.num_inside_body)}
 
 
-def _load_style(root: Path, category: str, index: int) -> np.ndarray:
-    return read_mesh(item_dir(root, "style", category, index) / "garment.ply").vertices
+def load_style(root: Path, category: str, index: int) -> np.ndarray:
+    """(V, 3) vertices of style item ``index`` (the draped garment), world metres."""
+    return read_mesh(item_dir(root, "style", category, index) / STYLE_FILES.garment).vertices
 
 
 def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int) -> np.ndarray:
@@ -123,27 +115,18 @@ def make_detail_item(config: SynthConfig, category: str, index: int, root: Path)
     ss = item_seed(config, "detail", category, index)
     rng = np.random.default_rng(ss)
     src = int(rng.integers(config.count("style")))
-    base = _load_style(root, category, src)
+    base = load_style(root, category, src)
     ctx = mean_body_context()
     faces = topology(category).faces
     sim = wrinkle(TriMesh(base, faces), ctx.vertices_rest, ctx.faces, config.wrinkle, rng, pinned=_pinned(category))
     fine = sim.vertices
     coarse = taubin_smooth(fine, faces, config.detail_smoothing_iterations)
+    amp = np.linalg.norm(fine - coarse, axis=1)
+    item = DetailItem(category, index, TriMesh(coarse, faces), TriMesh(fine, faces), src)
     with atomic_dir(item_dir(root, "detail", category, index)) as tmp:
-        write_mesh(tmp / "coarse.ply", TriMesh(coarse, faces))
-        write_mesh(tmp / "fine.ply", TriMesh(fine, faces))
-        amp = np.linalg.norm(fine - coarse, axis=1)
-        return _finish(tmp, {
-            "database": "detail", "category": category, "index": index, "seed_entropy": ss.entropy,
-            "spawn_key": list(ss.spawn_key), "source_style": src,
-            "files": {"coarse": "coarse.ply", "fine": "fine.ply"},
-            "detail_amplitude_mm": {"mean": float(amp.mean() * 1e3), "max": float(amp.max() * 1e3)},
-            "sim": _sim_stats(sim),
-        }, t0)
-
-
-def sample_phenotypes(rng: np.random.Generator) -> np.ndarray:
-    return np.array([rng.uniform(*PHENOTYPE_RANGES[k]) for k in PHENOTYPE_RANGES])
+        return write_detail_item(tmp, item, _provenance(
+            ss, t0, detail_amplitude_mm={"mean": float(amp.mean() * 1e3), "max": float(amp.max() * 1e3)},
+            sim=_sim_stats(sim)))
 
 
 def _bodies_along_pose(phenotypes: np.ndarray, pose: np.ndarray, num_keyframes: int):
@@ -160,18 +143,6 @@ def _bodies_along_pose(phenotypes: np.ndarray, pose: np.ndarray, num_keyframes: 
         return body.forward(params)
 
 
-def transfer_to_body(vertices_mean: np.ndarray, faces: np.ndarray, target: BodyContext,
-                     smooth_iterations: int) -> tuple[np.ndarray, np.ndarray]:
-    """Carry a garment from the mean body to a shaped rest body (Eq. 8: + w(G) B_s(beta)).
-
-    Returns (garment on the shaped rest body (N, 3), its skinning weights W~ (N, J))."""
-    mean = mean_body_context()
-    tr = transfer_skinning(vertices_mean, faces, mean.vertices_rest, mean.skin_weights, smooth_iterations)
-    shaped = vertices_mean + tr.transfer_displacement(target.vertices_rest - mean.vertices_rest)
-    shaped = enforce_clearance(shaped, faces, target.vertices_rest, target.faces, 0.003, rounds=2, smooth=0.2)
-    return shaped, tr.skin_weights
-
-
 def make_deformation_item(config: SynthConfig, category: str, index: int, root: Path) -> dict:
     """Garment Deformation database pair (D_T, D_F) with the body's shape and pose: D_T on the
     T-posed shaped body, D_F simulated while the body moves from rest to the target pose."""
@@ -183,9 +154,9 @@ def make_deformation_item(config: SynthConfig, category: str, index: int, root: 
     ss = item_seed(config, "deformation", category, index)
     rng = np.random.default_rng(ss)
     src = int(rng.integers(config.count("style")))
-    base = _load_style(root, category, src)
+    base = load_style(root, category, src)
     faces = topology(category).faces
-    phenotypes = sample_phenotypes(rng)
+    phenotypes = sample_phenotypes(rng, config.phenotypes)
     kind = POSE_KINDS[int(rng.integers(len(POSE_KINDS)))]
     pose = sample_pose(rng, get_body(), kind)
     ctx = body_context(phenotypes)
@@ -201,37 +172,16 @@ def make_deformation_item(config: SynthConfig, category: str, index: int, root: 
                  pinned_targets_sequence=pin_seq, seed=int(rng.integers(2**31)))
     params = BodyParams(torch.as_tensor(phenotypes, dtype=torch.float32)[None],
                         torch.as_tensor(pose)[None], torch.zeros(1, 3))
+    item = DeformationItem(category, index, TriMesh(d_rest, faces), TriMesh(sim.vertices, faces),
+                           TriMesh(seq[-1], ctx.faces), params, kind, src)
     with atomic_dir(item_dir(root, "deformation", category, index)) as tmp:
-        write_mesh(tmp / "rest.ply", TriMesh(d_rest, faces))
-        write_mesh(tmp / "posed.ply", TriMesh(sim.vertices, faces))
-        write_mesh(tmp / "body_posed.ply", TriMesh(seq[-1], ctx.faces))
-        write_json(tmp / "body.json", {**params.to_dict(), "pose_kind": kind})
-        return _finish(tmp, {
-            "database": "deformation", "category": category, "index": index, "seed_entropy": ss.entropy,
-            "spawn_key": list(ss.spawn_key), "source_style": src, "pose_kind": kind,
-            "phenotypes": phenotypes.tolist(),
-            "files": {"rest": "rest.ply", "posed": "posed.ply", "body_posed": "body_posed.ply", "body": "body.json"},
-            "sim": _sim_stats(sim),
-        }, t0)
-
-
-def pose_garment(vertices_mean: np.ndarray, faces: np.ndarray, ctx: BodyContext, bone_transforms: torch.Tensor,
-                 offsets: np.ndarray | None, smooth_iterations: int,
-                 skinning: SkinningTransfer | None = None) -> np.ndarray:
-    """LBS(G + B~_s(beta) + T) of a mean-body garment with weights transferred from the body
-    (``skinning``: that transfer when already computed for these vertices)."""
-    mean = mean_body_context()
-    tr = skinning if skinning is not None else transfer_skinning(vertices_mean, faces, mean.vertices_rest,
-                                                                 mean.skin_weights, smooth_iterations)
-    shape_disp = tr.transfer_displacement(ctx.vertices_rest - mean.vertices_rest)
-    t = np.zeros_like(vertices_mean) if offsets is None else offsets
-    return compose.compose_fine(vertices_mean, shape_disp, t, tr.skin_weights, bone_transforms.double().numpy())
+        return write_deformation_item(tmp, item, _provenance(ss, t0, sim=_sim_stats(sim)))
 
 
 def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -> dict:
     """Fine garment M_D (Eqs. 1-3, 7-10) with its T-posed coarse counterpart and paired renders."""
-    from garverse.render.cameras import CameraConfig, sample_camera
-    from garverse.render.views import render_sample, save_render_set
+    from garverse.render.cameras import sample_camera
+    from garverse.render.views import RenderConfig, render_sample, save_render_set
 
     t0 = time.perf_counter()
     ss = item_seed(config, "fine", category, index)
@@ -241,7 +191,7 @@ def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -
     k = min(config.styles_per_interpolation, n_style)
     style_ids = sorted(int(i) for i in rng.choice(n_style, size=k, replace=False))
     lam = rng.dirichlet(np.ones(k))
-    styles = np.stack([_load_style(root, category, i) for i in style_ids])
+    styles = np.stack([load_style(root, category, i) for i in style_ids])
     m_c = compose.interpolate_styles(styles, lam)
     # The style vector of M_C: the same convex combination of its sources' style vectors.
     space = style_space(category)
@@ -249,12 +199,12 @@ def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -
 
     det = int(rng.integers(config.count("detail")))
     ddir = item_dir(root, "detail", category, det)
-    m_l = compose.add_local_detail(m_c, read_mesh(ddir / "coarse.ply").vertices, read_mesh(ddir / "fine.ply").vertices)
+    m_l = compose.add_local_detail(m_c, read_mesh(ddir / DETAIL_FILES.coarse).vertices,
+                                   read_mesh(ddir / DETAIL_FILES.fine).vertices)
 
     dfm = int(rng.integers(config.count("deformation")))
     fdir = item_dir(root, "deformation", category, dfm)
-    body_json = json.loads((fdir / "body.json").read_text())
-    body_params = BodyParams.from_dict(body_json)
+    body_params, body_json = read_body_params_file(fdir / DEFORMATION_FILES.body)
     pose_kind = body_json["pose_kind"]
     phenotypes = body_params.phenotypes[0].double().numpy()
     ctx = body_context(phenotypes)
@@ -263,55 +213,39 @@ def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -
     with torch.no_grad():
         state = get_body().forward(body_params)
     bone_t = state.bone_transforms[0]
-    d_rest = read_mesh(fdir / "rest.ply").vertices
-    d_posed = read_mesh(fdir / "posed.ply").vertices
+    d_rest = read_mesh(fdir / DEFORMATION_FILES.rest).vertices
+    d_posed = read_mesh(fdir / DEFORMATION_FILES.posed).vertices
     # D_T's weights: those its source garment got when the database carried it to the shaped body
     # (the weights come from the mean-body garment; the clearance pass there moves no weights).
     d_src = read_record(root, "deformation", category, dfm)["source_style"]
     mean = mean_body_context()
-    d_weights = transfer_skinning(_load_style(root, category, d_src), faces, mean.vertices_rest, mean.skin_weights,
+    d_weights = transfer_skinning(load_style(root, category, d_src), faces, mean.vertices_rest, mean.skin_weights,
                                   config.skin_smoothing_iterations).skin_weights
     offsets = compose.deformation_offsets(d_rest, d_posed, d_weights, bone_t.double().numpy())
     body_posed = state.vertices_posed[0].double().numpy()
     m_d = pose_garment(m_l, faces, ctx, bone_t, offsets, config.skin_smoothing_iterations)
-    m_d = compose.resolve_collisions(m_d, body_posed, ctx.faces)
+    m_d = resolve_collisions(m_d, body_posed, ctx.faces)
 
     others = []
-    companion = COMPANION[category] if config.with_other_garments else None
+    companion = category_spec(category).companion if config.with_other_garments else None
     if companion is not None:
         tmpl = get_template(companion)
         other = pose_garment(tmpl.mesh.vertices, tmpl.mesh.faces, ctx, bone_t, None, config.skin_smoothing_iterations)
-        others.append(TriMesh(compose.resolve_collisions(other, body_posed, ctx.faces), tmpl.mesh.faces))
+        others.append(TriMesh(resolve_collisions(other, body_posed, ctx.faces), tmpl.mesh.faces))
 
     garment = TriMesh(m_d, faces)
     body_mesh = TriMesh(body_posed, ctx.faces)
-    cam_cfg = CameraConfig(width=config.image_size, height=config.image_size)
+    render_config = RenderConfig(appearance=config.appearance)
+    views = tuple(FINE_FILES.view(v) for v in range(config.renders_per_sample))
+    item = FineItem(category, index, garment, TriMesh(m_c, faces), TriMesh(m_l, faces), body_mesh, body_params,
+                    pose_kind, tuple(others), space.as_dict(style_vec),
+                    FineSources(tuple(style_ids), tuple(float(w) for w in lam), det, dfm), views)
     with atomic_dir(item_dir(root, "fine", category, index)) as tmp:
-        write_mesh(tmp / "garment_posed.ply", garment)
-        write_mesh(tmp / "garment_coarse_tpose.ply", TriMesh(m_c, faces))
-        write_mesh(tmp / "garment_fine_tpose.ply", TriMesh(m_l, faces))
-        write_mesh(tmp / "body_posed.ply", body_mesh)
-        for j, o in enumerate(others):
-            write_mesh(tmp / f"other_{j}.ply", o)
-        write_json(tmp / "body.json", {**body_params.to_dict(), "pose_kind": pose_kind})
-        renders = []
         allv = np.concatenate([body_posed, m_d] + [o.vertices for o in others])
-        for v in range(config.renders_per_sample):
-            cam = sample_camera(rng, allv.min(0), allv.max(0), cam_cfg, points_world=allv)
-            rs = render_sample(garment, body_mesh, others, cam, rng)
-            files = save_render_set(tmp / "renders" / f"view_{v:02d}", rs)
-            renders.append({"dir": f"renders/view_{v:02d}", "files": files})
-        return _finish(tmp, {
-            "database": "fine", "category": category, "index": index, "seed_entropy": ss.entropy,
-            "spawn_key": list(ss.spawn_key),
-            "sources": {"style": style_ids, "style_weights": lam.tolist(), "detail": det, "deformation": dfm},
-            "style": space.as_dict(style_vec),
-            "pose_kind": pose_kind, "phenotypes": phenotypes.tolist(),
-            "files": {"garment_posed": "garment_posed.ply", "garment_coarse_tpose": "garment_coarse_tpose.ply",
-                      "garment_fine_tpose": "garment_fine_tpose.ply", "body_posed": "body_posed.ply",
-                      "body": "body.json", "others": [f"other_{j}.ply" for j in range(len(others))]},
-            "renders": renders,
-        }, t0)
+        for view in views:
+            cam = sample_camera(rng, allv.min(0), allv.max(0), config.camera, points_world=allv)
+            save_render_set(tmp / view, render_sample(garment, body_mesh, others, cam, rng, render_config))
+        return write_fine_item(tmp, item, _provenance(ss, t0))
 
 
 ITEM_FUNCTIONS = {

@@ -9,6 +9,8 @@ import numpy as np
 
 from garverse.core.mesh import TriMesh
 from garverse.garment.bodyfit import mean_body_context
+from garverse.io.layout import (DEFORMATION_FILES, DETAIL_FILES, FINE_FILES, ITEM_RECORD, MANIFEST, RENDER_SET_FILES,
+                                RENDERS_DIR, STYLE_FILES, item_dir)
 from garverse.io.manifest import ManifestError, read_manifest
 from garverse.io.mesh_io import read_mesh
 from garverse.synth.config import DATABASES
@@ -25,33 +27,33 @@ def _tiles(root: Path, db: str, category: str, index: int, size: int) -> tuple[l
 
     from garverse.render.preview import render_mesh_thumbnail
 
-    d = root / db / category / f"{index:05d}"
+    d = item_dir(root, db, category, index)
     mean = mean_body_context()
     rest_body = TriMesh(mean.vertices_rest, mean.faces)
     col = COLOURS[db]
     name = f"{category} {index}"
     if db == "style":
-        g = read_mesh(d / "garment.ply")
+        g = read_mesh(d / STYLE_FILES.garment)
         return ([render_mesh_thumbnail([(rest_body, SKIN), (g, col)], "front", size),
                  render_mesh_thumbnail([(rest_body, SKIN), (g, col)], "left", size)],
                 [f"{name} front", f"{name} side"])
     if db == "detail":
-        lc, lf = read_mesh(d / "coarse.ply"), read_mesh(d / "fine.ply")
+        lc, lf = read_mesh(d / DETAIL_FILES.coarse), read_mesh(d / DETAIL_FILES.fine)
         return ([render_mesh_thumbnail([(lc, col)], "three_quarter", size),
                  render_mesh_thumbnail([(lf, col)], "three_quarter", size)], [f"{name} L_C", f"{name} L_F"])
     if db == "deformation":
-        body = read_mesh(d / "body_posed.ply")
-        dt, df = read_mesh(d / "rest.ply"), read_mesh(d / "posed.ply")
+        body = read_mesh(d / DEFORMATION_FILES.body_posed)
+        dt, df = read_mesh(d / DEFORMATION_FILES.rest), read_mesh(d / DEFORMATION_FILES.posed)
         return ([render_mesh_thumbnail([(dt, col)], "front", size),
                  render_mesh_thumbnail([(body, SKIN), (df, col)], "front", size)], [f"{name} D_T", f"{name} D_F"])
-    body = read_mesh(d / "body_posed.ply")
-    g = read_mesh(d / "garment_posed.ply")
+    body = read_mesh(d / FINE_FILES.body_posed)
+    g = read_mesh(d / FINE_FILES.garment_posed)
     tiles = [render_mesh_thumbnail([(body, SKIN), (g, col)], "three_quarter", size)]
     labels = [f"{name} M_D"]
-    for img in sorted((d / "renders").glob("view_*/image.png"))[:1]:
+    for img in sorted((d / RENDERS_DIR).glob(f"view_*/{RENDER_SET_FILES.image}"))[:1]:
         tiles.append(np.asarray(Image.open(img).convert("RGB").resize((size, size))))
         labels.append(f"{name} image")
-    for img in sorted((d / "renders").glob("view_*/normals_garment.png"))[:1]:
+    for img in sorted((d / RENDERS_DIR).glob(f"view_*/{RENDER_SET_FILES.normals_garment_front}"))[:1]:
         tiles.append(np.asarray(Image.open(img).convert("RGB").resize((size, size))))
         labels.append(f"{name} normals")
     return tiles, labels
@@ -62,14 +64,14 @@ def write_preview(root: str | Path, out_dir: str | Path | None = None, max_items
     from garverse.render.preview import contact_sheet, save_png
 
     root = Path(root)
-    if not (root / "manifest.json").is_file():
-        raise ManifestError(f"{root} holds no synthesis (no manifest.json)")
-    manifest = read_manifest(root / "manifest.json")
+    if not (root / MANIFEST).is_file():
+        raise ManifestError(f"{root} holds no synthesis (no {MANIFEST})")
+    manifest = read_manifest(root / MANIFEST)
     out = Path(out_dir) if out_dir is not None else root / "preview"
     written = []
     for db in DATABASES:
         for cat in manifest["config"]["categories"]:
-            done = sorted(p for p in (root / db / cat).glob("[0-9]*") if (p / "item.json").is_file())
+            done = sorted(p for p in (root / db / cat).glob("[0-9]*") if (p / ITEM_RECORD).is_file())
             if not done:
                 continue
             tiles, labels = [], []

@@ -8,7 +8,9 @@ Layout of the output directory::
     OUT/pca/<category>.npz                 statistical garment model (paper Eq. 4)
 
 Runs are deterministic for a seed (item seeds do not depend on worker count or order) and
-resumable: a rerun with the same seed skips items whose directory is complete.
+resumable: a rerun with the same configuration skips items whose directory is complete; any other
+change than counts, categories and workers (seed, simulation, camera, appearance or phenotype
+distributions, ...) is refused. File names: :mod:`garverse.io.layout`.
 """
 
 from __future__ import annotations
@@ -23,8 +25,10 @@ from typing import Callable
 
 import numpy as np
 
+from garverse.io.config_dict import ConfigDictError, dataclass_to_dict
+from garverse.io.layout import MANIFEST, database_manifest, pca_file
 from garverse.io.manifest import ManifestError, new_manifest, read_manifest, write_manifest
-from garverse.synth.config import DATABASES, SynthConfig
+from garverse.synth.config import DATABASES, SYNTH_SCHEMA_VERSION, SynthConfig
 from garverse.synth import items as synth_items
 
 logger = logging.getLogger(__name__)
@@ -33,10 +37,9 @@ ProgressFn = Callable[[str, int, int], None]
 
 
 def _worker_init() -> None:
-    import torch
+    from garverse.core.compute import configure_threads
 
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    torch.set_num_threads(1)
+    configure_threads()
 
 
 def _run_item(database: str, config: SynthConfig, category: str, index: int, root: str) -> dict:
@@ -53,34 +56,40 @@ def _check_writable(root: Path) -> None:
         raise OSError(f"output directory {root} is not writable: {exc.strerror or exc}") from exc
 
 
-def _comparable(config: SynthConfig) -> dict:
-    """Config fields that must match for a resume (counts and workers may change)."""
-    d = dataclasses.asdict(config)
-    for k in ("num_fine", "workers", "categories"):
-        d.pop(k)
-    return d
+#: Config fields a resume may change (the others must match the manifest's).
+RESUMABLE_FIELDS = ("num_fine", "workers", "categories")
+
+
+def changed_fields(old: SynthConfig, new: SynthConfig) -> list[str]:
+    """Fields other than :data:`RESUMABLE_FIELDS` in which two configs differ."""
+    return [f.name for f in dataclasses.fields(SynthConfig)
+            if f.name not in RESUMABLE_FIELDS and getattr(old, f.name) != getattr(new, f.name)]
+
+
+def _new_synth_manifest(stage: str, config: SynthConfig, **extra) -> dict:
+    return new_manifest(stage, dataclass_to_dict(config), synth_schema_version=SYNTH_SCHEMA_VERSION, **extra)
 
 
 def _load_or_create_manifest(root: Path, config: SynthConfig) -> dict:
-    path = root / "manifest.json"
+    path = root / MANIFEST
     if path.exists():
         manifest = read_manifest(path)
         if manifest.get("stage") != "synth":
             raise ManifestError(f"{path} is not a synth manifest")
-        old = manifest.get("resume_key")
-        new = _jsonable(_comparable(config))
-        if old != new:
-            changed = sorted(k for k in set(old or {}) | set(new) if (old or {}).get(k) != new.get(k))
+        version = manifest.get("synth_schema_version", 1)
+        if version != SYNTH_SCHEMA_VERSION:
+            raise ManifestError(f"{path}: synthesised with synth schema {version}, this version writes "
+                                f"{SYNTH_SCHEMA_VERSION} (docs/dataset.md); use a new output directory")
+        try:
+            old = SynthConfig.from_dict(manifest["config"])
+        except (KeyError, ConfigDictError) as exc:
+            raise ManifestError(f"{path}: its config does not reload ({exc}); use a new output directory") from exc
+        changed = changed_fields(old, config)
+        if changed:
             raise ManifestError(f"{root} was synthesised with another configuration (differs in {changed}); "
                                 "use a new output directory")
         return manifest
-    return new_manifest("synth", config, resume_key=_jsonable(_comparable(config)), databases={})
-
-
-def _jsonable(obj):
-    import json
-
-    return json.loads(json.dumps(obj, default=str))
+    return _new_synth_manifest("synth", config, databases={})
 
 
 def split_indices(num: int, test_fraction: float, seed: int, category_index: int) -> dict[str, list[int]]:
@@ -93,16 +102,16 @@ def split_indices(num: int, test_fraction: float, seed: int, category_index: int
 
 def run_synth(config: SynthConfig, out_dir: str | os.PathLike, progress: ProgressFn | None = None) -> dict:
     """Run (or resume) a synthesis. Returns the final run manifest."""
-    from garverse.core.categories import CATEGORIES
+    from garverse.core.categories import category_spec
 
     root = Path(out_dir)
     _check_writable(root)
     manifest = _load_or_create_manifest(root, config)
-    manifest["config"] = _jsonable(dataclasses.asdict(config))
+    manifest["config"] = dataclass_to_dict(config)
     db_manifests = {}
     for db in DATABASES:
-        p = root / db / "manifest.json"
-        db_manifests[db] = read_manifest(p) if p.exists() else new_manifest(f"synth.{db}", config, database=db)
+        p = root / database_manifest(db)
+        db_manifests[db] = read_manifest(p) if p.exists() else _new_synth_manifest(f"synth.{db}", config, database=db)
 
     ctx = mp.get_context("spawn")
     pool = cf.ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx, initializer=_worker_init) \
@@ -127,20 +136,20 @@ def run_synth(config: SynthConfig, out_dir: str | os.PathLike, progress: Progres
             for (c, i), record in results:
                 items[f"{c}/{i:05d}"] = record
                 done += 1
-                write_manifest(root / db / "manifest.json", db_manifests[db])
+                write_manifest(root / database_manifest(db), db_manifests[db])
                 if progress:
                     progress(db, done, len(tasks))
-            write_manifest(root / db / "manifest.json", db_manifests[db])
-            manifest["databases"][db] = {"manifest": f"{db}/manifest.json",
+            write_manifest(root / database_manifest(db), db_manifests[db])
+            manifest["databases"][db] = {"manifest": database_manifest(db),
                                          "counts": {c: config.count(db) for c in config.categories}}
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
 
-    manifest["split"] = {c: split_indices(config.count("fine"), config.test_fraction, config.seed, CATEGORIES.index(c))
+    manifest["split"] = {c: split_indices(config.count("fine"), config.test_fraction, config.seed, category_spec(c).class_id)
                          for c in config.categories}
     manifest["pca"] = fit_pca_models(root, config)
-    write_manifest(root / "manifest.json", manifest)
+    write_manifest(root / MANIFEST, manifest)
     return manifest
 
 
@@ -150,12 +159,12 @@ def fit_pca_models(root: Path, config: SynthConfig) -> dict:
 
     report = {}
     for c in config.categories:
-        garments = np.stack([synth_items._load_style(root, c, i) for i in range(config.count("style"))])
+        garments = np.stack([synth_items.load_style(root, c, i) for i in range(config.count("style"))])
         model = fit_pca(c, garments, NUM_COMPONENTS)
-        (root / "pca").mkdir(exist_ok=True)
-        model.save(root / "pca" / f"{c}.npz")
+        (root / pca_file(c)).parent.mkdir(exist_ok=True)
+        model.save(root / pca_file(c))
         err = reconstruction_error_mm(model, garments)
-        report[c] = {"file": f"pca/{c}.npz", "num_components": model.num_components,
+        report[c] = {"file": pca_file(c), "num_components": model.num_components,
                      "num_garments": int(len(garments)),
                      "explained_variance": float(model.explained_variance_ratio.sum()),
                      "train_error_mean_mm": err["mean_mm"], "train_error_max_mm": err["max_mm"]}

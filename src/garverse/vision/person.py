@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from garverse.body.keypoints import mirror_label
+from garverse.core.visibility import LANDMARK_SEEN, MASK_THRESHOLD
 
 NUM_LANDMARKS = 33
 #: MediaPipe landmark names in index order (BlazePose topology).
@@ -46,7 +47,7 @@ ANNY_TO_MEDIAPIPE: dict[str, str] = {
 }
 
 #: A landmark counts as seen when its visibility is at least this and it lies inside the image.
-VISIBILITY_SEEN = 0.5
+VISIBILITY_SEEN = LANDMARK_SEEN
 
 
 @dataclass(frozen=True)
@@ -97,7 +98,7 @@ class PersonObservation:
 
     @property
     def area_px(self) -> float:
-        return float((self.mask >= 0.5).sum())
+        return float((self.mask >= MASK_THRESHOLD).sum())
 
 
 _lock = threading.Lock()
@@ -191,7 +192,7 @@ def correct_back_view(rgb: np.ndarray, obs: PersonObservation) -> PersonObservat
     mirrored (its "left shoulder" is the right one) and its depths reversed. The tell is a
     contradiction between its metric landmarks, which put the nose in front of the ears (closer to
     the camera by more than NOSE_IN_FRONT_M), and the image, where no face is found around the
-    head. Measured on rendered views (``garverse.recon.landmark_calibration.make_view``, 20 each;
+    head. Measured on rendered views (``garverse.train.landmark_calibration.make_view``, 20 each;
     docs/body.md): front views all had a face (scores 0.61-0.90) and the nose 6-12 cm in front;
     side views mostly had no face but the nose within -2.4..+14 cm of the ears' depth; the back
     views MediaPipe swapped had no face and the nose 3.4-11 cm in front. Side views (MediaPipe's

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from garverse.body.keypoints import K
+from garverse.core.visibility import LANDMARK_USABLE
+from garverse.io.body_output import GARMENT_LABELS, GarmentMaskImages
 
 #: Bhattacharyya coefficient of the upper and lower cores' colour histograms from which they count
 #: as one garment. On 76 rendered views it was 0.64-1.00 for dresses and long coats, 0-0.43 for two
@@ -50,19 +52,15 @@ GRABCUT_SEED = 0
 WAISTBAND_ABOVE_HIPS = 0.15
 #: CIELAB distance to the face's colour under which a pixel is probably bare skin (None: no skin cue).
 SKIN_LAB: float | None = 18.0
-LABELS = {"background": 0, "upper": 1, "lower": 2, "full": 3, "skin_or_other": 4}
+#: Label values: the body output's garment labels, plus a working label for skin and other pixels.
+LABELS = {**GARMENT_LABELS, "skin_or_other": 4}
 
 
-@dataclass(frozen=True)
-class GarmentMasks:
-    """Visible and amodal masks, (H, W) bool each; ``layout`` is "upper+lower" or "full"."""
+@dataclass(frozen=True, eq=False)
+class GarmentMasks(GarmentMaskImages):
+    """The six visible and amodal masks, (H, W) bool each (``GarmentMaskImages``), with how they were
+    found; ``layout`` is "upper+lower" or "full"."""
 
-    upper_visible: np.ndarray
-    upper_amodal: np.ndarray
-    lower_visible: np.ndarray
-    lower_amodal: np.ndarray
-    full_visible: np.ndarray
-    full_amodal: np.ndarray
     layout: str
     source: str  # "auto" or "user"
     unseen: tuple[str, ...] = ()
@@ -79,12 +77,8 @@ class GarmentMasks:
             out[self.upper_visible] = LABELS["upper"]
         return out
 
-    def as_dict(self) -> dict[str, np.ndarray]:
-        return {k: getattr(self, k) for k in ("upper_visible", "upper_amodal", "lower_visible",
-                                                "lower_amodal", "full_visible", "full_amodal")}
 
-
-def _seen(vis, *names, thr=0.3):
+def _seen(vis, *names, thr=LANDMARK_USABLE):
     return all(vis[K[n]] >= thr for n in names)
 
 
@@ -254,10 +248,3 @@ def masks_from_labels(labels: np.ndarray) -> GarmentMasks:
     u, lo, f = lab == LABELS["upper"], lab == LABELS["lower"], lab == LABELS["full"]
     layout = "full" if f.any() and not (u.any() or lo.any()) else "upper+lower"
     return GarmentMasks(u, u.copy(), lo, lo.copy(), f, f.copy(), layout, "user")
-
-
-def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
-    """|a & b| / |a | b| of two boolean masks (1.0 when both are empty)."""
-    a, b = np.asarray(a, bool), np.asarray(b, bool)
-    union = np.logical_or(a, b).sum()
-    return float(np.logical_and(a, b).sum() / union) if union else 1.0

@@ -10,7 +10,7 @@ All garments of a category share the template topology, so every operation is pe
 D_T lives on the T-posed body of shape beta, while M_L is worn on the mean body; B~_s carries M_L
 onto the shaped body before the offsets are added (the paper's SMPL-shape transfer). LBS uses the
 garment weights W~ = w(M_L) W transferred from the body (Eq. 10); LBS^-1 of D_F uses D_T's weights.
-Collisions with the posed body are resolved at the end (``resolve_collisions``).
+Collisions with the posed body are resolved at the end (``garment.posing.resolve_collisions``).
 """
 
 from __future__ import annotations
@@ -57,17 +57,3 @@ def compose_fine(detailed_rest: np.ndarray, shape_displacement: np.ndarray, offs
     """Eq. 2: M_D = LBS(M_L + B~_s + T) with per-vertex garment weights W~ (Eq. 10)."""
     rest = np.asarray(detailed_rest, np.float64) + np.asarray(shape_displacement, np.float64) + np.asarray(offsets, np.float64)
     return lbs(_to_torch(rest)[None], _to_torch(skin_weights), _to_torch(bone_transforms)[None])[0].numpy()
-
-
-def resolve_collisions(vertices: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
-                       margin: float = 0.003) -> np.ndarray:
-    """Push garment vertices that ended inside the posed body onto its surface + ``margin`` (paper:
-    collisions resolved at the end of the composition).
-
-    Known limit: where the posed body overlaps itself (a hand resting on the hip), a point pushed
-    onto one part's surface can still be inside the other part; such points (a few per thousand
-    in those poses) are left rather than moved centimetres away, which would tear spikes.
-    """
-    from garverse.geometry.collision import push_out_of_body
-
-    return push_out_of_body(vertices, body_vertices, body_faces, margin)

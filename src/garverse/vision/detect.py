@@ -22,7 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from garverse.recon.person import PersonObservation, correct_back_view, run_pose, run_pose_transformed
+from garverse.core.visibility import LANDMARK_SEEN
+from garverse.geometry.iou import box_iou
+from garverse.vision.person import PersonObservation, correct_back_view, run_pose, run_pose_transformed
 
 logger = logging.getLogger(__name__)
 
@@ -41,6 +43,10 @@ class NoPersonError(ValueError):
     """No person was found in the photo."""
 
 
+#: HOG people-detector SVM scores below this are dropped (not a landmark visibility).
+HOG_MIN_SCORE = 0.3
+
+
 @dataclass(frozen=True)
 class Proposal:
     """A candidate person box (x0, y0, x1, y1) in processed-image pixels and who proposed it."""
@@ -48,14 +54,6 @@ class Proposal:
     box: tuple[float, float, float, float]
     source: str
     score: float
-
-
-def _box_iou(a, b) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
 
 
 def hog_proposals(rgb: np.ndarray) -> list[Proposal]:
@@ -70,7 +68,7 @@ def hog_proposals(rgb: np.ndarray) -> list[Proposal]:
     boxes, weights = hog.detectMultiScale(gray, winStride=(8, 8), padding=(16, 16), scale=1.08)
     out = []
     for (x, y, bw, bh), wt in zip(boxes, np.ravel(weights) if len(boxes) else []):
-        if float(wt) < 0.3:
+        if float(wt) < HOG_MIN_SCORE:
             continue
         out.append(Proposal((x / s, y / s, (x + bw) / s, (y + bh) / s), "hog", float(wt)))
     return out
@@ -97,7 +95,9 @@ def face_proposals(rgb: np.ndarray) -> list[Proposal]:
     return out
 
 
-def _grow(box, rgb_shape, frac: float) -> tuple[int, int, int, int]:
+def grow_box(box, rgb_shape, frac: float) -> tuple[int, int, int, int]:
+    """A crop around ``box`` (x0, y0, x1, y1) grown by ``frac`` and widened to >= 0.6 of its height,
+    clipped to the image: integer pixel bounds."""
     h, w = rgb_shape[:2]
     x0, y0, x1, y1 = box
     bw, bh = x1 - x0, y1 - y0
@@ -137,10 +137,10 @@ def find_people(rgb: np.ndarray) -> tuple[list[PersonObservation], list[Proposal
     found: list[PersonObservation] = []
 
     def add(obs: PersonObservation | None) -> None:
-        if obs is None or (obs.visibility >= 0.5).sum() < 6:
+        if obs is None or (obs.visibility >= LANDMARK_SEEN).sum() < 6:
             return
         for i, other in enumerate(found):
-            if _box_iou(obs.landmark_box, other.landmark_box) > SAME_PERSON_IOU:
+            if box_iou(obs.landmark_box, other.landmark_box) > SAME_PERSON_IOU:
                 if obs.visibility.sum() > other.visibility.sum():  # keep the better-seen copy
                     found[i] = obs
                 return
@@ -152,7 +152,7 @@ def find_people(rgb: np.ndarray) -> tuple[list[PersonObservation], list[Proposal
         cx, cy = (prop.box[0] + prop.box[2]) / 2, (prop.box[1] + prop.box[3]) / 2
         if any(b[0] <= cx <= b[2] and b[1] <= cy <= b[3] for b in (o.landmark_box for o in found)):
             continue
-        add(run_pose(rgb, _grow(prop.box, rgb.shape, 0.25)))
+        add(run_pose(rgb, grow_box(prop.box, rgb.shape, 0.25)))
     # Last resort for wide frames the detectors missed (small faces, non-pedestrian poses): square
     # windows of the image height at half-height strides, skipping those centred on someone found.
     h, w = rgb.shape[:2]

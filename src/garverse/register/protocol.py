@@ -1,7 +1,8 @@
 """Registration evaluation protocol (issue 3, paper §5): build targets that look like the implicit
 stage's output from a ground-truth garment, register a coarse garment of the same category onto
 them, and report Chamfer / normal consistency to the ground truth before and after, and the
-boundary-vertex error.
+boundary-vertex error. It lives in the registration stage (it runs :func:`register_garment`) and
+uses only the pure metrics of :mod:`garverse.geometry.metrics`, so no stage imports another.
 
 Target synthesis (:func:`implicit_like_target`): cap the garment's holes (the paper closes holes
 before computing occupancy), take the signed distance on a voxel grid, extract the zero level with
@@ -20,8 +21,8 @@ from scipy.spatial import cKDTree
 
 from garverse.core.garment import GarmentTemplate
 from garverse.core.mesh import TriMesh
-from garverse.evaluate.closing import cap_holes
-from garverse.evaluate.metrics import surface_metrics
+from garverse.geometry.closing import cap_holes
+from garverse.geometry.metrics import surface_metrics
 from garverse.geometry.normals import face_areas, vertex_normals
 from garverse.geometry.sampling import resample_polyline, sample_surface
 from garverse.geometry.topology import uniform_laplacian

@@ -1,0 +1,85 @@
+"""Putting a garment on a body: shape transfer, posing by transferred skinning, and collision
+push-out. Shared by the dataset (``synth``), the calibration trainer and reconstruction, so it lives
+below all of them.
+
+A garment made on the mean rest body (the template, a style garment, a PCA sample) is carried to a
+shaped, posed body by Eq. 2 with Eqs. 7-8 and 10 of the paper:
+
+    M_D = LBS(G + B~_s(G, beta) + T; W~ = w(G) W)
+
+(``garverse.garment.compose.compose_fine``), then points that ended inside the posed body are pushed
+out (``resolve_collisions``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from garverse.garment.bodyfit import BodyContext, mean_body_context
+from garverse.garment.compose import compose_fine
+from garverse.garment.program import enforce_clearance
+from garverse.garment.skinning import SkinningTransfer, transfer_skinning
+
+#: Clearance [m] kept from the skin when a garment is carried to a shaped rest body.
+SHAPE_TRANSFER_CLEARANCE_M = 0.003
+#: Margin [m] outside the posed body for garment points that ended inside it.
+COLLISION_MARGIN_M = 0.003
+
+
+def transfer_to_body(vertices_mean: np.ndarray, faces: np.ndarray, target: BodyContext,
+                     smooth_iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """Carry a garment from the mean body to a shaped rest body (Eq. 8: + w(G) B_s(beta)).
+
+    Args:
+        vertices_mean: (N, 3) float64 garment on the mean rest body, world metres.
+        faces: (F, 3) int garment faces.
+        target: the shaped rest body.
+        smooth_iterations: diffusion of the transferred weights over the garment (0 = the paper's).
+    Returns:
+        (garment on the shaped rest body (N, 3) float64, its skinning weights W~ (N, J) float64).
+    """
+    mean = mean_body_context()
+    tr = transfer_skinning(vertices_mean, faces, mean.vertices_rest, mean.skin_weights, smooth_iterations)
+    shaped = vertices_mean + tr.transfer_displacement(target.vertices_rest - mean.vertices_rest)
+    shaped = enforce_clearance(shaped, faces, target.vertices_rest, target.faces, SHAPE_TRANSFER_CLEARANCE_M,
+                               rounds=2, smooth=0.2)
+    return shaped, tr.skin_weights
+
+
+def pose_garment(vertices_mean: np.ndarray, faces: np.ndarray, ctx: BodyContext, bone_transforms: torch.Tensor,
+                 offsets: np.ndarray | None, smooth_iterations: int,
+                 skinning: SkinningTransfer | None = None) -> np.ndarray:
+    """LBS(G + B~_s(beta) + T) of a mean-body garment with weights transferred from the body.
+
+    Args:
+        vertices_mean: (N, 3) garment on the mean rest body, world metres.
+        faces: (F, 3) garment faces.
+        ctx: the shaped rest body the garment is worn on.
+        bone_transforms: (J, 4, 4) rest -> posed transforms of that body (``BodyState.bone_transforms[0]``).
+        offsets: (N, 3) rest-space deformation offsets T (Eq. 3), or None for none.
+        smooth_iterations: weight diffusion of the skinning transfer.
+        skinning: that transfer when already computed for these vertices (saves its cost).
+    Returns:
+        (N, 3) float64 posed garment, world metres (not yet pushed out of the body).
+    """
+    mean = mean_body_context()
+    tr = skinning if skinning is not None else transfer_skinning(vertices_mean, faces, mean.vertices_rest,
+                                                                 mean.skin_weights, smooth_iterations)
+    shape_disp = tr.transfer_displacement(ctx.vertices_rest - mean.vertices_rest)
+    t = np.zeros_like(vertices_mean) if offsets is None else offsets
+    return compose_fine(vertices_mean, shape_disp, t, tr.skin_weights, bone_transforms.double().numpy())
+
+
+def resolve_collisions(vertices: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
+                       margin: float = COLLISION_MARGIN_M) -> np.ndarray:
+    """Push garment vertices that ended inside the posed body onto its surface + ``margin`` (paper:
+    collisions resolved at the end of the composition).
+
+    Known limit: where the posed body overlaps itself (a hand resting on the hip), a point pushed
+    onto one part's surface can still be inside the other part; such points (a few per thousand
+    in those poses) are left rather than moved centimetres away, which would tear spikes.
+    """
+    from garverse.geometry.collision import push_out_of_body
+
+    return push_out_of_body(vertices, body_vertices, body_faces, margin)
