@@ -12,7 +12,7 @@ import importlib
 import logging
 import sys
 
-COMMANDS = ("synth", "preview", "register", "evaluate", "body")
+COMMANDS = ("synth", "preview", "register", "evaluate", "body", "reconstruct")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -83,3 +83,37 @@ def resolve_collisions(vertices: np.ndarray, body_vertices: np.ndarray, body_fac
     from garverse.geometry.collision import push_out_of_body
 
     return push_out_of_body(vertices, body_vertices, body_faces, margin)
+
+
+#: Gap [m] kept between an outer garment and the garment under it.
+LAYER_MARGIN_M = 0.004
+
+
+def layer_over(outer_vertices: np.ndarray, inner_vertices: np.ndarray, inner_faces: np.ndarray,
+               margin: float = LAYER_MARGIN_M, reach: float = 0.05) -> np.ndarray:
+    """Lay an outer garment over an inner one (coat over top, top over trousers).
+
+    An open garment has no inside for a winding number, so the side is the closest inner face's:
+    a point p within ``reach`` of the inner surface, whose closest inner point c has
+    ``(p - c) . n_c < margin`` (n_c that face's outward normal), is moved to ``c + margin n_c``.
+    Points farther than ``reach`` (across the body, e.g. a sleeve beside the trousers) are left.
+
+    Args:
+        outer_vertices: (N, 3) posed outer garment, world metres.
+        inner_vertices: (M, 3), inner_faces: (F, 3) posed inner garment (outward winding).
+    Returns:
+        (N, 3) float64 outer garment vertices.
+    """
+    import igl
+
+    out = np.array(outer_vertices, dtype=np.float64, copy=True)
+    v = np.ascontiguousarray(inner_vertices, dtype=np.float64)
+    f = np.ascontiguousarray(inner_faces, dtype=np.int64)
+    d2, face_idx, closest = igl.point_mesh_squared_distance(out, v, f)
+    tri = v[f[np.asarray(face_idx, dtype=np.int64)]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+    side = np.einsum("ij,ij->i", out - closest, n)
+    move = (np.sqrt(np.asarray(d2)) < reach) & (side < margin)
+    out[move] = closest[move] + margin * n[move]
+    return out

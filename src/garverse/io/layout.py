@@ -123,12 +123,34 @@ class BodyOutputFiles(_Files):
         return f"{self.masks_dir}/{name}.png"
 
 
+@dataclass(frozen=True)
+class ReconstructionFiles(_Files):
+    """One person's ``garverse reconstruct`` output (docs/reconstruction.md); per-garment files are
+    named by :meth:`garment` from the garment's category."""
+
+    body_glb: str = "body.glb"
+    overlay: str = "overlay.png"
+    views: str = "views.png"
+    report: str = "report.json"
+
+    @staticmethod
+    def garment(category: str, kind: str) -> str:
+        """``<category>.ply`` / ``.obj`` / ``.glb`` (kind "ply", "obj", "glb") or
+        ``<category>_silhouette.png`` (kind "silhouette")."""
+        if kind == "silhouette":
+            return f"{category}_silhouette.png"
+        if kind not in ("ply", "obj", "glb"):
+            raise ValueError(f"unknown garment file kind {kind!r}")
+        return f"{category}.{kind}"
+
+
 STYLE_FILES = StyleFiles()
 DETAIL_FILES = DetailFiles()
 DEFORMATION_FILES = DeformationFiles()
 FINE_FILES = FineFiles()
 RENDER_SET_FILES = RenderSetFiles()
 BODY_OUTPUT_FILES = BodyOutputFiles()
+RECONSTRUCTION_FILES = ReconstructionFiles()
 
 
 def item_dir(root: str | os.PathLike, database: str, category: str, index: int) -> Path:

@@ -1,0 +1,322 @@
+"""Stage: photo -> image-aligned coarse 3D garments (paper §4.1-4.2), ``garverse reconstruct``.
+
+For the chosen person of a photo (``garverse body``'s fit and garment masks):
+
+1. **Garments and categories**: from the garment masks' layout and geometry
+   (``vision.categories.guess_categories``) or ``--category``.
+2. **T-posed coarse garment** G on the mean body: the category's template (the default style of its
+   garment program) until a trained coarse estimator is given (``coarse_model``), which predicts the
+   PCA coefficients alpha of G(alpha) (Eq. 4).
+3. **Posing** (Eqs. 7-10): M_P = LBS(G + B~_s(G, beta), W~ = w(G) W) with the fitted anny body's
+   shape and pose, skinning weights transferred from the body (the dataset's code,
+   ``garment.posing``); points inside the posed body are pushed out; an outfit is layered (the
+   lower garment innermost, a top over it, a coat or dress outermost) without interpenetration.
+4. **Silhouette fit** (beyond the paper, when ``garverse.recon.silhouette_fit`` is available and a
+   PCA basis is known): the garment's coefficients and a small placement correction are refined so
+   that its projection matches its visible / amodal masks.
+
+Output per person (``io.layout.RECONSTRUCTION_FILES``, written atomically as one directory):
+``<category>.ply/.obj`` (template topology), ``<category>.glb`` (skinned to the body's skeleton),
+``body.glb``, ``overlay.png``, ``<category>_silhouette.png`` (visible silhouette at the photo's
+size, 0/255), ``views.png`` (front, side, back), ``report.json`` (categories and confidences,
+coefficients, body and camera, boundaries, timings, silhouette IoU).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from garverse.core.categories import category_spec, validate_category
+from garverse.core.mesh import TriMesh
+from garverse.recon.body_stage import BodyStageConfig, BodyStageResult, camera_in_original_pixels, process_photo
+from garverse.vision.categories import GarmentGuess, guess_categories
+
+logger = logging.getLogger(__name__)
+
+#: Layering order: garments of a lower rank are put on first (worn under the others).
+LAYER_RANK = {"lower": 0, "upper": 1, "full": 2}
+#: Colours (sRGB) of the garments in the overlay and the views, by region.
+REGION_COLOURS = {"upper": (0.86, 0.24, 0.55), "lower": (0.2, 0.6, 0.95), "full": (0.55, 0.85, 0.2)}
+BODY_COLOUR = (0.8, 0.7, 0.6)
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """Settings of ``garverse reconstruct``."""
+
+    body: BodyStageConfig = field(default_factory=BodyStageConfig)
+    """The body stage (person choice, processing size, body fit)."""
+    skin_smoothing_iterations: int = 10
+    """Diffusion of the transferred skinning weights over the garment (as the dataset's)."""
+    views_size: int = 320
+    """Pixel size of each tile of views.png."""
+
+
+@dataclass(frozen=True)
+class ReconstructedGarment:
+    """One garment on the fitted body.
+
+    Attributes:
+        guess: its category, region, confidence and evidence.
+        vertices_tpose: (V, 3) float64 T-posed coarse garment G on the mean body, world metres.
+        vertices_posed: (V, 3) float64 final posed garment (collisions resolved, layered), world.
+        vertices_rest: (V, 3) float64 its rest-pose counterpart on the fitted body's shape
+            (inverse LBS of ``vertices_posed``): the bind pose of the skinned .glb.
+        faces: (F, 3) template faces.
+        skin_weights: (V, J) transferred weights W~.
+        coefficients: PCA coefficients of G, or None when G is the template (no coarse model).
+        source: where G came from: "template" or the coarse model's path.
+    """
+
+    guess: GarmentGuess
+    vertices_tpose: np.ndarray
+    vertices_posed: np.ndarray
+    vertices_rest: np.ndarray
+    faces: np.ndarray
+    skin_weights: np.ndarray
+    coefficients: np.ndarray | None
+    source: str
+
+
+@dataclass
+class PersonReconstruction:
+    """Everything reconstructed for one person of one photo (processed-image pixels unless said)."""
+
+    body: BodyStageResult
+    garments: list[ReconstructedGarment]
+    body_vertices_rest: np.ndarray
+    body_vertices_posed: np.ndarray
+    rest_bone_frames: np.ndarray
+    bone_transforms: np.ndarray
+    timings_s: dict
+
+
+def _guesses(res: BodyStageResult, categories: tuple[str, ...] | None) -> list[GarmentGuess]:
+    if not categories:
+        return guess_categories(res.masks, res.keypoints_uv_observed, res.visibility)
+    out = []
+    for c in categories:
+        spec = category_spec(c)
+        out.append(GarmentGuess(spec.name, spec.region, 1.0, {}, "user"))
+    regions = [g.region for g in out]
+    if len(set(regions)) != len(regions) or ("full" in regions and len(regions) > 1):
+        raise ValueError(f"--category {' '.join(categories)}: give one full-length garment (dress, coat) "
+                         "or at most one upper (top) and one lower (pant, skirt) garment")
+    return out
+
+
+def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = ReconstructConfig(),
+                       categories: tuple[str, ...] | None = None) -> PersonReconstruction:
+    """Coarse garments for the person of a body-stage result (steps 1-3 of the module docstring)."""
+    import torch
+
+    from garverse.body.anny_body import get_body, inverse_lbs
+    from garverse.garment.bodyfit import body_context, mean_body_context
+    from garverse.garment.posing import layer_over, pose_garment, resolve_collisions
+    from garverse.garment.skinning import transfer_skinning
+    from garverse.garment.templates import get_template
+
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    body = get_body()
+    with torch.no_grad():
+        state = body.forward(res.fit.params)
+        rest = body.rest_model(res.fit.params.phenotypes)
+    bone_t = state.bone_transforms[0]
+    body_posed = state.vertices_posed[0].double().numpy()
+    ctx = body_context(res.fit.params.phenotypes[0].double().numpy())
+    mean = mean_body_context()
+    timings["body_model"] = time.perf_counter() - t
+
+    guesses = sorted(_guesses(res, categories), key=lambda g: LAYER_RANK[g.region])
+    garments: list[ReconstructedGarment] = []
+    posed_so_far: list[TriMesh] = []
+    for g in guesses:
+        t = time.perf_counter()
+        tmpl = get_template(g.category)
+        g_tpose = tmpl.mesh.vertices.copy()
+        faces = tmpl.mesh.faces
+        tr = transfer_skinning(g_tpose, faces, mean.vertices_rest, mean.skin_weights, config.skin_smoothing_iterations)
+        posed = pose_garment(g_tpose, faces, ctx, bone_t, None, config.skin_smoothing_iterations, tr)
+        posed = resolve_collisions(posed, body_posed, body.faces)
+        for inner in posed_so_far:  # worn over the garments put on before it
+            posed = layer_over(posed, inner.vertices, inner.faces)
+        w = torch.as_tensor(tr.skin_weights)
+        rest_v = inverse_lbs(torch.as_tensor(posed)[None], w, bone_t.double()[None])[0].numpy()
+        garments.append(ReconstructedGarment(g, g_tpose, posed, rest_v, faces, tr.skin_weights, None, "template"))
+        posed_so_far.append(TriMesh(posed, faces))
+        timings[f"garment.{g.category}"] = time.perf_counter() - t
+    return PersonReconstruction(res, garments, state.vertices_rest[0].double().numpy(), body_posed,
+                                rest["rest_bone_poses"][0].double().numpy(), bone_t.double().numpy(), timings)
+
+
+# ------------------------------------------------------------------------------------------ output
+def render_labels(rec: PersonReconstruction, camera, alone: int | None = None) -> np.ndarray:
+    """(H, W) int32 labels of the body (1) and garment k (k + 2) seen by ``camera``; with ``alone``,
+    garment ``alone`` only (its amodal silhouette)."""
+    from garverse.render.rasterizer import LabelledMesh, render_gbuffer
+
+    if alone is not None:
+        g = rec.garments[alone]
+        meshes = [LabelledMesh(TriMesh(g.vertices_posed, g.faces), alone + 2)]
+    else:
+        from garverse.body.anny_body import get_body
+
+        meshes = [LabelledMesh(TriMesh(rec.body_vertices_posed, get_body().faces), 1)]
+        meshes += [LabelledMesh(TriMesh(g.vertices_posed, g.faces), k + 2) for k, g in enumerate(rec.garments)]
+    return render_gbuffer(meshes, camera).labels
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    from garverse.geometry.iou import mask_iou
+
+    return float(mask_iou(a, b))
+
+
+def silhouette_report(rec: PersonReconstruction) -> tuple[list[dict], np.ndarray]:
+    """Per garment: IoU of its projected visible silhouette with its visible mask and of its amodal
+    silhouette with its amodal mask (processed pixels); and the scene's label map."""
+    labels = render_labels(rec, rec.body.fit.camera)
+    out = []
+    for k, g in enumerate(rec.garments):
+        region = g.guess.region
+        vis = labels == k + 2
+        amodal = render_labels(rec, rec.body.fit.camera, alone=k) > 0
+        out.append({"visible": _iou(vis, getattr(rec.body.masks, f"{region}_visible")),
+                    "amodal": _iou(amodal, getattr(rec.body.masks, f"{region}_amodal"))})
+    return out, labels
+
+
+def overlay_image(rec: PersonReconstruction, labels: np.ndarray) -> np.ndarray:
+    """(h, w, 3) uint8: the photo (processed size) with each garment's visible projection tinted and
+    outlined, and a legend."""
+    import cv2
+
+    rgb = rec.body.image.rgb.astype(np.float64)
+    img = 0.5 * rgb + 0.5 * rgb.mean(axis=2, keepdims=True)
+    for k, g in enumerate(rec.garments):
+        m = labels == k + 2
+        colour = 255.0 * np.asarray(REGION_COLOURS[g.guess.region])
+        img[m] = 0.45 * img[m] + 0.55 * colour
+    img = np.ascontiguousarray(img.astype(np.uint8))
+    for k, g in enumerate(rec.garments):
+        cs, _ = cv2.findContours((labels == k + 2).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        colour = tuple(int(255 * c) for c in REGION_COLOURS[g.guess.region])
+        cv2.drawContours(img, cs, -1, colour, 2, lineType=cv2.LINE_AA)
+        line = f"{g.guess.category} ({g.guess.source}, {g.guess.confidence:.2f})"
+        cv2.putText(img, line, (6, 16 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+    return img
+
+
+def views_image(rec: PersonReconstruction, size: int) -> np.ndarray:
+    """Garments on the body from the front, the subject's left side and the back."""
+    from garverse.body.anny_body import get_body
+    from garverse.render.preview import contact_sheet, render_mesh_thumbnail
+
+    meshes = [(TriMesh(rec.body_vertices_posed, get_body().faces), BODY_COLOUR)]
+    meshes += [(TriMesh(g.vertices_posed, g.faces), REGION_COLOURS[g.guess.region]) for g in rec.garments]
+    tiles = [render_mesh_thumbnail(meshes, view=v, size=size) for v in ("front", "left", "back")]
+    return contact_sheet(tiles, ["front", "side (left)", "back"], cols=3)
+
+
+def _upscale_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    from PIL import Image
+
+    if (mask.shape[1], mask.shape[0]) == tuple(size):
+        return mask
+    return np.asarray(Image.fromarray(mask.astype(np.uint8) * 255).resize(size, Image.NEAREST)) > 127
+
+
+def write_person(rec: PersonReconstruction, out_dir: str | os.PathLike, config: ReconstructConfig,
+                 photo: str | os.PathLike, started: float | None = None) -> dict:
+    """Write one person's outputs into ``out_dir`` atomically; returns the report (its
+    ``timings_s.total`` counts from ``started``, a ``time.perf_counter()`` value, when given)."""
+    from garverse.body.anny_body import get_body
+    from garverse.io.atomic import atomic_dir, write_json
+    from garverse.io.config_dict import dataclass_to_dict
+    from garverse.io.gltf import write_skinned_glb
+    from garverse.io.layout import MANIFEST, RECONSTRUCTION_FILES as F
+    from garverse.io.manifest import new_manifest, write_manifest
+    from garverse.io.mesh_io import write_mesh
+    from garverse.io.records import write_png
+    from garverse.garment.templates import get_template
+
+    t = time.perf_counter()
+    body = get_body()
+    res = rec.body
+    ious, labels = silhouette_report(rec)
+    rec.timings_s["silhouettes"] = time.perf_counter() - t
+    t = time.perf_counter()
+    overlay = overlay_image(rec, labels)
+    views = views_image(rec, config.views_size)
+    rec.timings_s["pictures"] = time.perf_counter() - t
+    img = res.image
+    camera = camera_in_original_pixels(res.fit.camera, img.scale, img.original_size)
+    report = {
+        "image": str(Path(photo).resolve()), "original_size": list(img.original_size),
+        "processed_size": list(img.size), "person": config.body.person, "num_people": res.num_people,
+        "mask_layout": res.masks.layout, "unseen_garment_regions": list(res.masks.unseen),
+        "body": {"params": res.fit.params.to_dict(), "unseen_keypoints": res.fit.unseen_keypoints},
+        "camera_original_px": camera.to_dict(),
+        "garments": [],
+        "timings_s": {**{k: round(v, 4) for k, v in res.timings_s.items()},
+                      **{k: round(v, 4) for k, v in rec.timings_s.items()}},
+    }
+    with atomic_dir(out_dir) as tmp:
+        write_skinned_glb(tmp / F.body_glb, rec.body_vertices_rest, body.faces, body.skin_weights.double().numpy(),
+                          body.bone_labels, body.bone_parents, rec.rest_bone_frames, rec.bone_transforms,
+                          "body", (*BODY_COLOUR, 1.0))
+        for k, g in enumerate(rec.garments):
+            c = g.guess.category
+            mesh = TriMesh(g.vertices_posed, g.faces)
+            write_mesh(tmp / F.garment(c, "ply"), mesh)
+            write_mesh(tmp / F.garment(c, "obj"), mesh)
+            write_skinned_glb(tmp / F.garment(c, "glb"), g.vertices_rest, g.faces, g.skin_weights, body.bone_labels,
+                              body.bone_parents, rec.rest_bone_frames, rec.bone_transforms, c,
+                              (*REGION_COLOURS[g.guess.region], 1.0))
+            vis = _upscale_mask(labels == k + 2, img.original_size)
+            write_png(tmp / F.garment(c, "silhouette"), vis.astype(np.uint8) * 255)
+            tmpl = get_template(c)
+            report["garments"].append({
+                "category": c, "region": g.guess.region, "confidence": round(g.guess.confidence, 4),
+                "category_source": g.guess.source, "evidence": g.guess.evidence,
+                "coarse_source": g.source,
+                "coefficients": None if g.coefficients is None else [float(a) for a in g.coefficients],
+                "silhouette_iou": {k2: round(v, 4) for k2, v in ious[k].items()},
+                "files": {kind: F.garment(c, kind) for kind in ("ply", "obj", "glb", "silhouette")},
+                "boundaries": {b.name: b.vertex_indices.tolist() for b in tmpl.boundaries},
+            })
+        write_png(tmp / F.overlay, overlay)
+        write_png(tmp / F.views, views)
+        if started is not None:
+            report["timings_s"]["total"] = round(time.perf_counter() - started, 4)
+        write_json(tmp / F.report, report)
+        write_manifest(tmp / MANIFEST, new_manifest("reconstruct", dataclass_to_dict(config),
+                                                    inputs={"image": str(Path(photo).resolve())}))
+    return report
+
+
+def reconstruct_photo(photo: str | os.PathLike, out_dir: str | os.PathLike,
+                      config: ReconstructConfig = ReconstructConfig(), categories: tuple[str, ...] | None = None,
+                      person_mask_path: str | None = None, garment_mask_path: str | None = None) -> dict:
+    """Photo -> one person's coarse garments written to ``out_dir``; returns the report. Raises
+    ``ValueError`` / ``OSError`` subclasses on bad input, before anything is written."""
+    for c in categories or ():
+        validate_category(c)
+    t0 = time.perf_counter()
+    res = process_photo(photo, config.body, person_mask_path, garment_mask_path)
+    rec = reconstruct_person(res, config, categories)
+    if not rec.garments:
+        raise ValueError(f"{photo}: no garment found in the garment masks (layout {res.masks.layout}); "
+                         f"give --category or --mask")
+    return write_person(rec, out_dir, config, photo, t0)
+
+
+__all__ = ["PersonReconstruction", "ReconstructConfig", "ReconstructedGarment",
+           "reconstruct_person", "reconstruct_photo", "write_person"]

@@ -1,0 +1,143 @@
+"""Coarse reconstruction: category rules on hand-made masks, layering, the skinned glTF against our
+LBS, and ``garverse reconstruct`` end to end on a real photo and on bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from garverse.body.keypoints import K
+from garverse.cli.main import main as cli_main
+from garverse.vision.categories import guess_categories, legs_apart, sleeve_coverage
+from garverse.vision.masks import GarmentMasks
+
+from conftest import real_photo, requires_real
+
+
+def _keypoints():
+    """A standing person in a 100 x 200 image: hips at row 100, knees 140, elbows 70, wrists 95."""
+    uv = np.zeros((23, 2))
+    vis = np.ones(23)
+    for side, x in (("left", 60.0), ("right", 40.0)):
+        uv[K[f"{side}_hip"]] = (x - 5, 100)
+        uv[K[f"{side}_knee"]] = (x - 5, 140)
+        uv[K[f"{side}_elbow"]] = (x + 15 * (1 if side == "left" else -1), 70)
+        uv[K[f"{side}_wrist"]] = (x + 18 * (1 if side == "left" else -1), 95)
+    return uv, vis
+
+
+def _masks(full=None, upper=None, lower=None):
+    z = np.zeros((200, 100), bool)
+    f, u, lo = (z if m is None else m for m in (full, upper, lower))
+    layout = "full" if full is not None else "upper+lower"
+    return GarmentMasks(u, u, lo, lo, f, f, layout, "user")
+
+
+def test_trousers_and_skirt_from_the_gap_between_the_legs():
+    uv, vis = _keypoints()
+    trousers = np.zeros((200, 100), bool)
+    trousers[90:180, 30:48] = True
+    trousers[90:180, 52:70] = True
+    trousers[90:115, 30:70] = True  # joined above the crotch (row 114)
+    skirt = np.zeros((200, 100), bool)
+    skirt[90:160, 28:72] = True
+    # crotch row = 100 + 0.35 * (140 - 100) = 114; rows 114..179 hold mask, 115..179 are split in two
+    assert legs_apart(trousers, uv, vis) == pytest.approx(65 / 66)
+    assert legs_apart(skirt, uv, vis) == 0.0
+    assert [g.category for g in guess_categories(_masks(lower=trousers), uv, vis)] == ["pant"]
+    assert [g.category for g in guess_categories(_masks(lower=skirt), uv, vis)] == ["skirt"]
+
+
+def test_coat_and_dress_from_the_forearms():
+    uv, vis = _keypoints()
+    dress = np.zeros((200, 100), bool)
+    dress[50:170, 35:65] = True
+    coat = dress.copy()
+    coat[60:100, 15:85] = True  # sleeves over both forearms
+    assert sleeve_coverage(dress, uv, vis) == 0.0 and sleeve_coverage(coat, uv, vis) == 1.0
+    assert guess_categories(_masks(full=coat), uv, vis)[0].category == "coat"
+    d = guess_categories(_masks(full=dress), uv, vis)[0]
+    assert d.category == "dress" and d.confidence == 1.0
+    vis_no_arms = vis.copy()
+    vis_no_arms[[K["left_wrist"], K["right_wrist"]]] = 0.0
+    assert guess_categories(_masks(full=coat), uv, vis_no_arms)[0].confidence == 0.5  # unseen: a guess
+
+
+def test_layer_over_moves_only_what_is_under_the_inner_garment():
+    from garverse.garment.posing import layer_over
+
+    # inner: a square sheet in z = 0, normal +z; outer points above, below and far away
+    inner_v = np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]])
+    inner_f = np.array([[0, 1, 2], [0, 2, 3]])
+    pts = np.array([[0.1, 0.2, -0.01], [0.3, 0.0, 0.002], [0.0, 0.0, 0.03], [0.0, 0.0, -0.2]])
+    out = layer_over(pts, inner_v, inner_f, margin=0.004, reach=0.05)
+    np.testing.assert_allclose(out[0], [0.1, 0.2, 0.004], atol=1e-12)
+    np.testing.assert_allclose(out[1], [0.3, 0.0, 0.004], atol=1e-12)
+    np.testing.assert_array_equal(out[2:], pts[2:])  # already outside / beyond reach
+
+
+def test_skinned_glb_reproduces_our_lbs(body, tmp_path):
+    from garverse.body.anny_body import lbs
+    from garverse.io.gltf import read_skinned_glb, write_skinned_glb
+
+    p = body.default_params()
+    p.pose_rotvec[0, body.bone_index("upperarm01.L")] = torch.tensor([0.0, 0.0, 0.8])
+    p.pose_rotvec[0, body.bone_index("upperleg01.R")] = torch.tensor([0.6, 0.0, 0.2])
+    p.translation[0] = torch.tensor([0.3, -1.0, 0.1])
+    with torch.no_grad():
+        st = body.forward(p)
+        rest = body.rest_model(p.phenotypes)
+    frames = rest["rest_bone_poses"][0].double().numpy()
+    tr = st.bone_transforms[0].double().numpy()
+    # a few garment-like points with blended weights, and the body itself
+    rng = np.random.default_rng(0)
+    idx = rng.choice(body.num_vertices, 300, replace=False)
+    v = st.vertices_rest[0].double().numpy()[idx] + 0.01
+    w = body.skin_weights.double().numpy()[idx]
+    faces = np.stack([np.arange(0, 297, 3), np.arange(1, 298, 3), np.arange(2, 299, 3)], 1)
+    path = write_skinned_glb(tmp_path / "g.glb", v, faces, w, body.bone_labels, body.bone_parents, frames, tr, "g")
+    d = read_skinned_glb(path)
+    expected = lbs(torch.as_tensor(v)[None], torch.as_tensor(w), torch.as_tensor(tr)[None])[0].numpy()
+    np.testing.assert_allclose(d["vertices_skinned"], expected, atol=2e-5)  # float32 file, <= 8 influences
+    np.testing.assert_allclose(d["vertices_rest"], v, atol=1e-6)
+    np.testing.assert_array_equal(d["faces"], faces)
+    np.testing.assert_allclose(d["weights"].sum(1), 1.0, atol=1e-6)
+
+
+@requires_real("ryota.png")
+def test_reconstruct_cli_on_a_real_photo(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert cli_main(["reconstruct", str(real_photo("ryota.png")), "--out", str(out)]) == 0
+    d = out / "ryota" / "person_00"
+    report = json.loads((d / "report.json").read_text())
+    cats = [g["category"] for g in report["garments"]]
+    assert cats == ["pant", "top"]  # layered: the lower garment first
+    from PIL import Image
+
+    from garverse.garment.templates import get_template
+    from garverse.io.mesh_io import read_mesh
+
+    for g in report["garments"]:
+        mesh = read_mesh(d / g["files"]["ply"])
+        tmpl = get_template(g["category"])
+        np.testing.assert_array_equal(mesh.faces, tmpl.mesh.faces)  # template topology
+        assert set(g["boundaries"]) == set(tmpl.boundary_names)
+        sil = np.asarray(Image.open(d / g["files"]["silhouette"]))
+        assert sil.shape == (report["original_size"][1], report["original_size"][0])
+        assert set(np.unique(sil)) <= {0, 255} and sil.max() == 255
+        assert 0.2 < g["silhouette_iou"]["amodal"] <= 1.0
+    for name in ("body.glb", "overlay.png", "views.png", "manifest.json", "pant.obj", "top.glb"):
+        assert (d / name).is_file(), name
+    assert "ryota.png" in capsys.readouterr().out  # the summary table
+
+
+def test_reconstruct_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
+    bad = tmp_path / "not_a_photo.png"
+    bad.write_text("no image here")
+    out = tmp_path / "out"
+    assert cli_main(["reconstruct", str(bad), "--out", str(out)]) == 2
+    assert "not_a_photo.png" in capsys.readouterr().err
+    assert not (out / "not_a_photo").exists()
+    assert cli_main(["reconstruct", str(tmp_path / "missing.jpg"), "--out", str(out)]) == 2
+    assert cli_main(["reconstruct", str(bad), "--out", str(out), "--category", "top", "top"]) == 2
