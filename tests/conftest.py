@@ -70,3 +70,30 @@ def body64():
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+#: The category of the shared mini synthesis.
+MINI_SYNTH_CATEGORY = "skirt"
+
+
+def mini_synth_config():
+    """The shared mini synthesis's config: the ``mini`` preset, one category, tiny simulations,
+    64 px renders (~20-75 s on 2 cores)."""
+    import dataclasses
+
+    from garverse.synth.config import MINI
+
+    tiny_sim = dataclasses.replace(MINI.drape, max_frames=6, min_frames=3, transition_frames=5, settle_frames=2,
+                                   substeps=3)
+    return dataclasses.replace(MINI, categories=(MINI_SYNTH_CATEGORY,), workers=1, drape=tiny_sim, deform=tiny_sim,
+                               wrinkle=tiny_sim).with_image_size(64)
+
+
+@pytest.fixture(scope="session")
+def mini_synth_run(tmp_path_factory):
+    """``(root, manifest)`` of one mini synthesis (:func:`mini_synth_config`) per test session,
+    shared by tests/test_synth.py and tests/test_train.py; tests must not modify it."""
+    from garverse.synth.runner import run_synth
+
+    root = tmp_path_factory.mktemp("mini_synth")
+    return root, run_synth(mini_synth_config(), root)

@@ -141,3 +141,26 @@ def test_reconstruct_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     assert not (out / "not_a_photo").exists()
     assert cli_main(["reconstruct", str(tmp_path / "missing.jpg"), "--out", str(out)]) == 2
     assert cli_main(["reconstruct", str(bad), "--out", str(out), "--category", "top", "top"]) == 2
+
+
+@requires_real("ryota.png")
+def test_reconstruct_with_a_trained_coarse_model(mini_synth_run, tmp_path):
+    """A (smoke-)trained coarse estimator plugs in: the skirt comes from G(alpha) predicted from the
+    photo (coefficients reported, the T-posed garment equal to the model's decoding), the top, which
+    the model has no head for, from its template."""
+    from garverse.models.coarse import load_coarse_estimator
+    from garverse.recon.reconstruct import ReconstructConfig, reconstruct_person
+    from garverse.recon.body_stage import process_photo
+    from garverse.train.coarse import COARSE_PRESETS, train_coarse
+
+    root, _ = mini_synth_run
+    train_coarse(root, tmp_path / "coarse", COARSE_PRESETS["smoke"])
+    ckpt = tmp_path / "coarse" / "coarse_estimator.safetensors"
+    cfg = ReconstructConfig(coarse_model=str(ckpt))
+    res = process_photo(real_photo("ryota.png"), cfg.body)
+    rec = reconstruct_person(res, cfg, ("skirt", "top"))
+    skirt, top = rec.garments
+    assert skirt.guess.category == "skirt" and skirt.source == str(ckpt) and skirt.coefficients is not None
+    model, _, pca = load_coarse_estimator(ckpt)
+    np.testing.assert_allclose(skirt.vertices_tpose, pca["skirt"].decode(skirt.coefficients), atol=1e-5)
+    assert top.source == "template" and top.coefficients is None

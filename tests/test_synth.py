@@ -16,23 +16,20 @@ from garverse.io.mesh_io import read_mesh
 from garverse.io.render_view import read_render_view
 from garverse.io.synth_items import DeformationItem, DetailItem, FineItem, StyleItem, read_synth_index
 from garverse.synth import items as synth_items
-from garverse.synth.config import DATABASES, MINI, SYNTH_SCHEMA_VERSION, SynthConfig
+from garverse.synth.config import DATABASES, SYNTH_SCHEMA_VERSION, SynthConfig
 from garverse.synth.runner import run_synth
 
-#: The module's fixture runs a mini synthesis (~75 s on 2 cores).
+from conftest import MINI_SYNTH_CATEGORY as CATEGORY, mini_synth_config
+
+#: The module's fixture is the session's mini synthesis (~75 s on 2 cores, shared with test_train).
 pytestmark = pytest.mark.slow
 
-CATEGORY = "skirt"
-TINY_SIM = dataclasses.replace(MINI.drape, max_frames=6, min_frames=3, transition_frames=5, settle_frames=2, substeps=3)
-CONFIG = dataclasses.replace(MINI, categories=(CATEGORY,), workers=1, drape=TINY_SIM, deform=TINY_SIM,
-                             wrinkle=TINY_SIM).with_image_size(64)
+CONFIG = mini_synth_config()
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synth")
-    manifest = run_synth(CONFIG, root)
-    return root, manifest
+def run_dir(mini_synth_run):
+    return mini_synth_run
 
 
 def test_manifest_schema(run_dir):

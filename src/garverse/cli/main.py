@@ -12,7 +12,7 @@ import importlib
 import logging
 import sys
 
-COMMANDS = ("synth", "preview", "register", "evaluate", "body", "reconstruct")
+COMMANDS = ("synth", "preview", "register", "evaluate", "body", "reconstruct", "train")
 
 
 def build_parser() -> argparse.ArgumentParser:

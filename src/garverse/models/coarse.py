@@ -195,8 +195,9 @@ def coarse_source(rgb: np.ndarray, mask_visible: np.ndarray, mask_amodal: np.nda
     """Channels of the window that holds ``box`` scaled by ``reach`` about its centre (plus the
     bilinear footprint), pooled by :func:`pool_factor` ``(box, size)``.
 
-    Sampling any box inside that window from the source equals sampling it from the whole image;
-    the training set keeps sources instead of whole views (``reach`` covers its box jitter).
+    Sampling any box inside that window from the source equals sampling it from the whole image
+    (up to the float32 round-off of the grid coordinates, ~1e-7 window pixels); the training set
+    keeps sources instead of whole views (``reach`` covers its box jitter).
     """
     _check_input(rgb, mask_visible, mask_amodal)
     f = pool_factor(box, size)

@@ -24,6 +24,7 @@ coefficients, body and camera, boundaries, timings, silhouette IoU).
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import time
@@ -52,6 +53,9 @@ class ReconstructConfig:
 
     body: BodyStageConfig = field(default_factory=BodyStageConfig)
     """The body stage (person choice, processing size, body fit)."""
+    coarse_model: str | None = None
+    """A ``garverse train coarse`` checkpoint (``coarse_estimator.safetensors``): the T-posed
+    garment is then G(alpha) with alpha predicted from the photo; None: the category's template."""
     skin_smoothing_iterations: int = 10
     """Diffusion of the transferred skinning weights over the garment (as the dataset's)."""
     views_size: int = 320
@@ -135,13 +139,19 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
     timings["body_model"] = time.perf_counter() - t
 
     guesses = sorted(_guesses(res, categories), key=lambda g: LAYER_RANK[g.region])
+    estimator = load_estimator(config.coarse_model) if config.coarse_model else None
     garments: list[ReconstructedGarment] = []
     posed_so_far: list[TriMesh] = []
     for g in guesses:
         t = time.perf_counter()
         tmpl = get_template(g.category)
-        g_tpose = tmpl.mesh.vertices.copy()
         faces = tmpl.mesh.faces
+        coefficients, source = None, "template"
+        if estimator is not None and g.category in estimator.config.categories:
+            coefficients, g_tpose = estimate_coarse(estimator, res, g)
+            source = str(config.coarse_model)
+        else:
+            g_tpose = tmpl.mesh.vertices.copy()
         tr = transfer_skinning(g_tpose, faces, mean.vertices_rest, mean.skin_weights, config.skin_smoothing_iterations)
         posed = pose_garment(g_tpose, faces, ctx, bone_t, None, config.skin_smoothing_iterations, tr)
         posed = resolve_collisions(posed, body_posed, body.faces)
@@ -149,11 +159,42 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
             posed = layer_over(posed, inner.vertices, inner.faces)
         w = torch.as_tensor(tr.skin_weights)
         rest_v = inverse_lbs(torch.as_tensor(posed)[None], w, bone_t.double()[None])[0].numpy()
-        garments.append(ReconstructedGarment(g, g_tpose, posed, rest_v, faces, tr.skin_weights, None, "template"))
+        garments.append(ReconstructedGarment(g, g_tpose, posed, rest_v, faces, tr.skin_weights, coefficients, source))
         posed_so_far.append(TriMesh(posed, faces))
         timings[f"garment.{g.category}"] = time.perf_counter() - t
     return PersonReconstruction(res, garments, state.vertices_rest[0].double().numpy(), body_posed,
                                 rest["rest_bone_poses"][0].double().numpy(), bone_t.double().numpy(), timings)
+
+
+def load_estimator(path: str | os.PathLike):
+    """The coarse estimator of a checkpoint (``models.coarse.load_coarse_estimator``), cached per path."""
+    return _load_estimator_cached(str(Path(path).resolve()))
+
+
+@functools.lru_cache(maxsize=2)
+def _load_estimator_cached(path: str):
+    from garverse.models.coarse import load_coarse_estimator
+
+    return load_coarse_estimator(path)
+
+
+def estimate_coarse(estimator, res: BodyStageResult, guess: GarmentGuess) -> tuple[np.ndarray, np.ndarray]:
+    """(alpha (K,), G(alpha) (V, 3) float64 on the mean body) of one garment from the photo and its
+    masks (paper §4.1: the CNN encoder maps the image to the category's PCA coefficients)."""
+    import torch
+
+    from garverse.core.categories import category_spec
+    from garverse.models.coarse import coarse_input
+
+    model, cfg, _ = estimator
+    vis = getattr(res.masks, f"{guess.region}_visible")
+    amodal = getattr(res.masks, f"{guess.region}_amodal")
+    x = coarse_input(res.image.rgb, vis, amodal | vis, cfg.input_size, cfg.crop_margin)
+    with torch.no_grad():
+        alpha = model(x[None], torch.tensor([category_spec(guess.category).class_id]))
+        verts = model.decode(alpha, guess.category)[0]
+    k = model.pca[guess.category].components.shape[0]
+    return alpha[0, :k].double().numpy(), verts.double().numpy()
 
 
 # ------------------------------------------------------------------------------------------ output

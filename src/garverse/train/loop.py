@@ -23,7 +23,6 @@ so a resumed run draws the same batches as an uninterrupted one.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 import os
@@ -87,8 +86,9 @@ class TrainConfig:
     steps: int = 2000
     """Optimiser steps."""
     batch_size: int = 16
-    learning_rate: float = 3e-4
-    """Adam base rate (the paper's coarse estimator: 3e-4, batch 128)."""
+    learning_rate: float = 1e-3
+    """Adam base rate (the paper trains its coarse estimator at 3e-4, batch 128, for 1000 epochs of
+    10,000 pairs; a CPU run takes far fewer steps, so a higher rate with a cosine decay)."""
     weight_decay: float = 0.0
     """Adam L2 weight decay."""
     grad_clip_norm: float | None = 10.0
@@ -111,6 +111,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.learning_rate <= 0 or self.weight_decay < 0:
             raise ValueError("learning_rate must be > 0 and weight_decay >= 0")
+        if self.grad_clip_norm is not None and self.grad_clip_norm <= 0:
+            raise ValueError(f"grad_clip_norm must be > 0 or None, got {self.grad_clip_norm}")
 
 
 #: Base of the presets.
@@ -124,11 +126,12 @@ SHIP = dataclasses.replace(BASE, steps=20000, batch_size=16, log_every=50, val_e
 TRAIN_PRESETS: dict[str, TrainConfig] = {"smoke": SMOKE, "ship": SHIP}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class TrainResult:
     """What :func:`train` returns.
 
     Attributes:
+        model: the trained model (eval mode), as saved in ``checkpoint``.
         checkpoint: the final ``<name>.safetensors``.
         steps: steps trained in total (resumed ones included).
         final_train_loss: mean training loss over the last ``log_every`` steps.
@@ -139,6 +142,7 @@ class TrainResult:
             included; validation and checkpoints not).
     """
 
+    model: torch.nn.Module
     checkpoint: Path
     steps: int
     final_train_loss: float
@@ -241,6 +245,11 @@ def _load_optimizer(opt: torch.optim.Optimizer, tensors: Mapping[str, torch.Tens
     opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
 
 
+#: TrainConfig fields a resumed run may change (they do not change the optimisation up to the
+#: resume step; a new ``steps`` stretches a cosine schedule from there on).
+_RESUMABLE_CHANGES = ("steps", "log_every", "val_every", "checkpoint_every", "show_progress", "compute")
+
+
 def _save_resume(out_dir: Path, model, opt, model_config, step: int, history: list, config: TrainConfig) -> None:
     opt_tensors, opt_meta = _optimizer_tensors(opt)
     tensors = {f"model.{k}": v for k, v in model.state_dict().items()} | opt_tensors
@@ -256,7 +265,7 @@ def _load_resume(out_dir: Path, model, opt, model_config, config: TrainConfig) -
         raise ValueError(f"{path}: saved for another model config; cannot resume")
     saved = dict(meta["train_config"])
     now = dataclass_to_dict(config)
-    differs = sorted(k for k in now if k not in ("steps", "show_progress") and saved.get(k) != now[k])
+    differs = sorted(k for k in now if k not in _RESUMABLE_CHANGES and saved.get(k) != now[k])
     if differs:
         raise ValueError(f"{path}: saved with another training config (differs in {differs}); cannot resume")
     model.load_state_dict({k[len("model."):]: v for k, v in state.items() if k.startswith("model.")})
@@ -264,7 +273,8 @@ def _load_resume(out_dir: Path, model, opt, model_config, config: TrainConfig) -
     return int(meta["step"]), list(meta["history"])
 
 
-def plot_loss_curve(path: str | os.PathLike, history: Sequence[Mapping[str, float]], title: str = "") -> None:
+def plot_loss_curve(path: str | os.PathLike, history: Sequence[Mapping[str, float]], title: str = "",
+                    loss_label: str = "loss") -> None:
     """Write the train / validation loss curves of ``history`` as a PNG (matplotlib, Agg)."""
     import matplotlib
 
@@ -278,7 +288,7 @@ def plot_loss_curve(path: str | os.PathLike, history: Sequence[Mapping[str, floa
         if pts:
             ax.plot(*zip(*pts), style, label=key.replace("_", " "), markersize=3)
     ax.set_xlabel("step")
-    ax.set_ylabel("loss")
+    ax.set_ylabel(loss_label)
     if any(h.get("train_loss", 0) > 0 for h in history):
         ax.set_yscale("log")
     ax.set_title(title)
@@ -289,10 +299,23 @@ def plot_loss_curve(path: str | os.PathLike, history: Sequence[Mapping[str, floa
         fig.savefig(tmp, format="png")
 
 
+def check_out_dir(out_dir: str | os.PathLike, resume: bool) -> None:
+    """``ValueError`` unless ``out_dir`` is absent or empty (a new run) or, with ``resume``, holds a
+    ``resume.safetensors`` (also refused: a path that is a file)."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"{out_dir} is a file, not a directory")
+    if resume:
+        if not checkpoint_path(out_dir / RESUME_NAME).is_file():
+            raise ValueError(f"{out_dir}: nothing to resume (no {RESUME_NAME}.safetensors)")
+    elif out_dir.exists() and any(out_dir.iterdir()):
+        raise ValueError(f"{out_dir} is not empty (resume to continue its run, or choose another directory)")
+
+
 def train(model: torch.nn.Module, train_dataset: Any, val_dataset: Any | None, loss_fn: LossFn,
           config: TrainConfig, out_dir: str | os.PathLike, model_config: Any, *,
           metrics_fn: MetricsFn | None = None, metadata: Mapping[str, Any] | None = None,
-          manifest_extra: Mapping[str, Any] | None = None, name: str = "model",
+          manifest_extra: Mapping[str, Any] | None = None, name: str = "model", loss_label: str = "loss",
           resume: bool = False) -> TrainResult:
     """Train ``model`` with Adam on ``train_dataset`` (map-style: ``len`` and ``[i]`` -> a sample
     that ``default_collate`` batches) for ``config.steps`` steps; validate on ``val_dataset``.
@@ -300,19 +323,17 @@ def train(model: torch.nn.Module, train_dataset: Any, val_dataset: Any | None, l
     Writes ``out_dir`` (module docstring). ``model_config`` is the dataclass that rebuilds the
     model (saved in the checkpoints); ``metadata`` (the training command, the data...) goes into
     the final checkpoint's metadata with the seed, steps, final losses and metrics;
-    ``manifest_extra`` into the manifest. ``resume``: continue from ``out_dir``'s
-    ``resume.safetensors`` (same model and training config but ``steps``). Without ``resume``,
-    ``out_dir`` must not hold a run already.
+    ``manifest_extra`` into the manifest; ``loss_label`` names the loss curve's axis.
+    ``resume``: continue from ``out_dir``'s ``resume.safetensors`` (same model config; same
+    training config but steps, logging, validation and snapshot intervals, progress and
+    compute). Without ``resume``, ``out_dir`` must not hold a run already.
 
     Seeds with :func:`seed_everything` ``(config.seed)`` on entry (the caller seeds before
     building the model). Threads are the entry point's business (``core.compute``).
     """
     out_dir = Path(out_dir)
     device = config.compute.device
-    if out_dir.exists() and any(out_dir.iterdir()) and not resume:
-        raise ValueError(f"{out_dir} is not empty (pass resume to continue a run, or choose another directory)")
-    if resume and not checkpoint_path(out_dir / RESUME_NAME).is_file():
-        raise ValueError(f"{out_dir}: nothing to resume (no {RESUME_NAME}.safetensors)")
+    check_out_dir(out_dir, resume)
     seed_everything(config.seed)
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
@@ -322,6 +343,7 @@ def train(model: torch.nn.Module, train_dataset: Any, val_dataset: Any | None, l
         log.info("resuming %s at step %d", out_dir, start)
         if start >= config.steps:
             raise ValueError(f"{out_dir}: already trained {start} steps (>= {config.steps})")
+        (out_dir / MANIFEST).unlink(missing_ok=True)  # the run is unfinished again
     out_dir.mkdir(parents=True, exist_ok=True)
 
     from tqdm import tqdm
@@ -349,16 +371,17 @@ def train(model: torch.nn.Module, train_dataset: Any, val_dataset: Any | None, l
                 torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)
             opt.step()
             step_seconds += time.perf_counter() - t0
-            recent.append(float(loss))
+            recent.append(float(loss.detach()))
             done = step + 1
+            is_last = done == config.steps
             bar.update(1)
-            if done % config.log_every == 0 or done == config.steps:
+            if done % config.log_every == 0 or is_last:
                 rec = {"step": done, "train_loss": float(np.mean(recent)), "lr": lr}
                 history.append(rec)
                 bar.set_postfix(loss=f"{rec['train_loss']:.4g}")
                 log.debug("step %d: train loss %.5g (lr %.3g)", done, rec["train_loss"], lr)
                 last_train, recent = rec["train_loss"], []
-            if val_dataset is not None and len(val_dataset) and (done % config.val_every == 0 or done == config.steps):
+            if val_dataset is not None and len(val_dataset) and (done % config.val_every == 0 or is_last):
                 val_loss = evaluate_loss(model, val_dataset, loss_fn, config.batch_size, device)
                 rec = {"step": done, "val_loss": val_loss}
                 if metrics_fn is not None:
@@ -371,7 +394,7 @@ def train(model: torch.nn.Module, train_dataset: Any, val_dataset: Any | None, l
                 history.append(rec)
                 log.info("step %d: val loss %.5g %s", done, val_loss,
                          " ".join(f"{k}={v:.4g}" for k, v in metrics.items()))
-            if done % config.checkpoint_every == 0 or done == config.steps:
+            if done % config.checkpoint_every == 0 or is_last:
                 _save_resume(out_dir, model, opt, model_config, done, history, config)
     finally:
         bar.close()
@@ -382,7 +405,7 @@ def train(model: torch.nn.Module, train_dataset: Any, val_dataset: Any | None, l
             "final_train_loss": last_train, "final_val_loss": val_loss, "metrics": metrics,
             "train_config": dataclass_to_dict(config)}
     ckpt = save_checkpoint(out_dir / name, model.state_dict(), model_config, meta)
-    plot_loss_curve(out_dir / LOSS_CURVE, history, title=name)
+    plot_loss_curve(out_dir / LOSS_CURVE, history, title=name, loss_label=loss_label)
     manifest = new_manifest("train", config, model_config=dataclass_to_dict(model_config),
                             **dict(manifest_extra or {}), history=history,
                             result={"final_train_loss": last_train, "final_val_loss": val_loss,
@@ -392,4 +415,4 @@ def train(model: torch.nn.Module, train_dataset: Any, val_dataset: Any | None, l
     write_manifest(out_dir / MANIFEST, manifest)
     log.info("trained %d steps (%.3f s/step): train loss %.5g, val loss %s -> %s", trained, seconds_per_step,
              last_train, "n/a" if val_loss is None else f"{val_loss:.5g}", ckpt)
-    return TrainResult(ckpt, config.steps, last_train, val_loss, metrics, tuple(history), seconds_per_step)
+    return TrainResult(model, ckpt, config.steps, last_train, val_loss, metrics, tuple(history), seconds_per_step)

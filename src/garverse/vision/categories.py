@@ -100,27 +100,31 @@ def legs_apart(mask: np.ndarray, keypoints_uv: np.ndarray, visibility: np.ndarra
     return split / len(below)
 
 
+def _threshold_guess(region: str, key: str, value: float | None, threshold: float, above: Category,
+                     below: Category) -> GarmentGuess:
+    """``above`` when the measurement reaches the threshold, else ``below``; an unmeasurable garment
+    (None: the body parts are not seen) is ``above`` at confidence 0.5."""
+    if value is None:
+        return GarmentGuess(above, region, 0.5, {key: None})
+    return GarmentGuess(above if value >= threshold else below, region, _confidence(value, threshold), {key: value})
+
+
 def guess_categories(masks, keypoints_uv: np.ndarray, visibility: np.ndarray) -> list[GarmentGuess]:
     """The garments of a photo from its garment masks (``vision.masks.GarmentMasks``): one full
     garment (coat or dress), or a top and / or a lower garment (pant or skirt). Garments whose masks
     are empty are not listed."""
-    out = []
     if masks.layout == "full":
-        if masks.full_visible.any():
-            cov = sleeve_coverage(masks.full_amodal, keypoints_uv, visibility)
-            if cov is None:
-                out.append(GarmentGuess("dress", "full", 0.5, {"sleeve_coverage": None}))
-            else:
-                cat = "coat" if cov >= COAT_SLEEVE_COVERAGE else "dress"
-                out.append(GarmentGuess(cat, "full", _confidence(cov, COAT_SLEEVE_COVERAGE), {"sleeve_coverage": cov}))
-        return out
+        if not masks.full_visible.any():
+            return []
+        cov = sleeve_coverage(masks.full_amodal, keypoints_uv, visibility)
+        guess = _threshold_guess("full", "sleeve_coverage", cov, COAT_SLEEVE_COVERAGE, "coat", "dress")
+        if cov is None:  # no forearm seen: the garment most full-length garments are
+            guess = GarmentGuess("dress", "full", 0.5, guess.evidence)
+        return [guess]
+    out = []
     if masks.upper_visible.any():
         out.append(GarmentGuess("top", "upper", 1.0, {}))
     if masks.lower_visible.any():
         split = legs_apart(masks.lower_visible, keypoints_uv, visibility)
-        if split is None:
-            out.append(GarmentGuess("pant", "lower", 0.5, {"split_rows": None}))
-        else:
-            cat = "pant" if split >= PANT_SPLIT_ROWS else "skirt"
-            out.append(GarmentGuess(cat, "lower", _confidence(split, PANT_SPLIT_ROWS), {"split_rows": split}))
+        out.append(_threshold_guess("lower", "split_rows", split, PANT_SPLIT_ROWS, "pant", "skirt"))
     return out

@@ -1,0 +1,62 @@
+"""``garverse train <model>``: train a learned estimator on a synthesis (``garverse synth``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+
+#: Presets of ``garverse train coarse`` (the keys of ``garverse.train.coarse.COARSE_PRESETS``,
+#: spelled here so that building the parser does not import torch).
+COARSE_PRESET_NAMES = ("smoke", "ship")
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("train", help="train a learned estimator on a synthesis",
+                              description=__doc__.splitlines()[0])
+    models = p.add_subparsers(dest="model", required=True)
+    c = models.add_parser(
+        "coarse", help="the coarse garment estimator (paper §4.1): image -> PCA coefficients of the garment",
+        description="Train the coarse garment estimator on the train split of a synthesis and validate it on "
+                    "the test split. Writes DIR/coarse_estimator.safetensors (weights, config and PCA models), "
+                    "DIR/loss_curve.png, DIR/resume.safetensors and DIR/manifest.json (docs/training.md).")
+    c.add_argument("--data", required=True, help="synthesis directory (garverse synth --out), with renders and PCA")
+    c.add_argument("--out", required=True, help="output directory (new or empty; with --resume, a run to continue)")
+    c.add_argument("--preset", choices=COARSE_PRESET_NAMES, default="ship",
+                   help="smoke: a few steps of a small network (checks); ship: the shipped estimator")
+    c.add_argument("--steps", type=int, default=None, help="optimiser steps (overrides the preset)")
+    c.add_argument("--seed", type=int, default=None, help="seed (overrides the preset's 0)")
+    c.add_argument("--resume", action="store_true", help="continue the run in --out from its last snapshot")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
+    c.set_defaults(run=run_coarse)
+    return p
+
+
+def _command(args: argparse.Namespace) -> str:
+    """The command line that reproduces this run."""
+    words = ["garverse", "train", "coarse", "--data", str(args.data), "--out", str(args.out), "--preset", args.preset]
+    for flag, value in (("--steps", args.steps), ("--seed", args.seed)):
+        if value is not None:
+            words += [flag, str(value)]
+    return shlex.join(words + (["--resume"] if args.resume else []))
+
+
+def run_coarse(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from garverse.core.compute import configure_threads
+    from garverse.train.coarse import COARSE_PRESETS, train_coarse
+
+    config = COARSE_PRESETS[args.preset]
+    changes = {"show_progress": not args.no_progress}
+    if args.steps is not None:
+        changes["steps"] = args.steps
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    config = dataclasses.replace(config, train=dataclasses.replace(config.train, **changes))
+    configure_threads(config.train.compute.num_threads)
+    result = train_coarse(args.data, args.out, config, command=_command(args), resume=args.resume)
+    print(json.dumps({"checkpoint": str(result.checkpoint), "steps": result.steps,
+                      "final_train_loss": result.final_train_loss, "final_val_loss": result.final_val_loss,
+                      "metrics": result.metrics, "seconds_per_step": round(result.seconds_per_step, 4)}, indent=2))
+    return 0

@@ -1,0 +1,283 @@
+"""Silhouette fit (issue 8, beyond the paper): refine a posed coarse garment's PCA coefficients and a
+small correction of its placement so that its projection matches the garment's masks in the photo.
+
+The garment is the PCA model (paper Eq. 4) carried to the body as in ``garverse.garment.posing``,
+with the shape displacement B~_s and the per-vertex blended transforms A = sum_j w~_j T_j held fixed
+(both come from the initial garment), so the posed garment is affine in the coefficients:
+
+    P(alpha) = A [mean + sum_k alpha_k U_k + B~_s; 1]  =  P_0 + sum_k alpha_k A_R U_k
+    X(alpha, t, s) = c + s (P(alpha) - c) + t        (c: centroid of the initial posed garment, fixed)
+
+The energy, minimised by Adam over z = alpha / sigma_alpha, t / sigma_t and log(s) / sigma_s (each
+parameter in units of its prior's std, so one learning rate suits all):
+
+    E = w_sil E_sil + w_coef sum_k (alpha_k / sigma_k)^2 + w_place (|t|^2 / sigma_t^2 + log(s)^2 / sigma_s^2)
+
+with sigma_k the PCA component's std (singular value / sqrt(N - 1)). E_sil is a soft IoU over the
+pixels whose answer is known, with S the soft silhouette (``render.soft_silhouette``) at the fit
+raster and per fit pixel v = fraction visible, o = fraction outside the amodal mask:
+
+    E_sil = 1 - sum_p v_p S_p / (sum_p v_p + sum_p o_p S_p)
+
+i.e. 1 - IoU of S with the visible set, where the union counts S only outside the amodal mask:
+visible pixels should be covered, pixels outside the amodal mask should not be, and hidden pixels
+(amodal but not visible: behind an arm or another garment) count neither way. docs/silhouette.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from garverse.core.camera import PerspectiveCamera
+from garverse.geometry.iou import mask_iou
+from garverse.render.soft_silhouette import CUTOFF_SIGMAS, Aggregation, EdgeMode, hard_silhouette, soft_silhouette
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SigmaSchedule:
+    """Softness of the silhouette over the iterations, in fit-raster pixels: geometric from
+    ``start_px`` at the first iteration to ``end_px`` at the last (wide first for a wide basin,
+    sharp at the end for an exact outline)."""
+
+    start_px: float = 1.0
+    end_px: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not (self.start_px > 0 and self.end_px > 0):
+            raise ValueError("sigmas must be > 0")
+
+    def at(self, iteration: int, num_iterations: int) -> float:
+        """sigma at ``iteration`` (0-based) of ``num_iterations``."""
+        if num_iterations <= 1:
+            return float(self.end_px)
+        return float(self.start_px * (self.end_px / self.start_px) ** (iteration / (num_iterations - 1)))
+
+
+@dataclass(frozen=True)
+class SilhouetteFitConfig:
+    """Settings of :func:`fit_silhouette`."""
+
+    iterations: int = 100
+    """Adam steps."""
+    learning_rate: float = 0.1
+    """Adam step size at the first iteration, in units of each parameter's prior std (coefficients:
+    sigma_k; translation: ``translation_prior_m``; log scale: ``log_scale_prior``)."""
+    final_learning_rate: float = 0.003
+    """Adam step size at the last iteration; it decays geometrically in between (Adam's steps do
+    not shrink near a minimum by themselves: a fixed step leaves the parameters wandering)."""
+    sigma: SigmaSchedule = field(default_factory=SigmaSchedule)
+    """Softness of the silhouette over the iterations (fit-raster pixels)."""
+    silhouette_weight: float = 1.0
+    """w_sil, on the soft-IoU term E_sil in [0, 1]."""
+    coefficient_prior_weight: float = 1e-3
+    """w_coef, on sum_k (alpha_k / sigma_k)^2 (a Gaussian prior at the PCA mean)."""
+    placement_prior_weight: float = 1e-2
+    """w_place, on |t|^2 / sigma_t^2 + log(s)^2 / sigma_s^2 (it settles what one view leaves open:
+    a shift along the viewing ray against a scale)."""
+    translation_prior_m: float = 0.05
+    """sigma_t [m]: the translation correction's prior std (per axis)."""
+    log_scale_prior: float = 0.05
+    """sigma_s: the log scale correction's prior std."""
+    free_translation: bool = True
+    """Fit a translation (3,) in world metres."""
+    free_scale: bool = True
+    """Fit a uniform scale about the initial garment's centroid."""
+    max_side_px: int = 192
+    """The fit rasterises at the camera image downsampled by the least integer factor that brings
+    its long side to at most this (masks averaged over the factor x factor blocks)."""
+    aggregation: Aggregation = "max"
+    """How the soft rasteriser combines faces: "max" (sigmoid of the signed distance to the union of
+    the triangles: no bias) or "union" (SoftRas 1 - prod(1 - p_f): dilated where layers overlap,
+    docs/silhouette.md)."""
+    edges: EdgeMode = "contour"
+    """Where a face's coverage falls off inside it: "contour" edges only, or "all" edges (SoftRas)."""
+    cutoff_sigmas: float = CUTOFF_SIGMAS
+    """How far past each face's box the soft rasteriser looks, in sigmas."""
+
+    def __post_init__(self) -> None:
+        if self.iterations < 0 or self.learning_rate <= 0 or self.final_learning_rate <= 0 or self.max_side_px < 1:
+            raise ValueError("need iterations >= 0, learning rates > 0, max_side_px >= 1")
+        if self.translation_prior_m <= 0 or self.log_scale_prior <= 0:
+            raise ValueError("prior stds must be > 0")
+
+
+@dataclass(frozen=True)
+class SilhouetteFitResult:
+    """Attributes:
+        coefficients: (K,) float64 fitted alpha (raw PCA coefficients, as ``GarmentPCA.encode``).
+        translation_m: (3,) float64 fitted translation correction, world metres.
+        scale: fitted uniform scale about the initial posed garment's centroid.
+        vertices_world: (V, 3) float64 fitted posed garment, world metres.
+        iou_visible_before, iou_visible_after: IoU of the garment's hard silhouette (rendered alone,
+            camera resolution) with ``mask_visible``, before and after the fit.
+        iou_amodal_before, iou_amodal_after: the same with ``mask_amodal``.
+        loss_history: (iterations,) float64 E per iteration (at that iteration's sigma).
+        num_iterations: Adam steps taken.
+        seconds: wall time of the fit.
+    """
+
+    coefficients: np.ndarray
+    translation_m: np.ndarray
+    scale: float
+    vertices_world: np.ndarray
+    iou_visible_before: float
+    iou_visible_after: float
+    iou_amodal_before: float
+    iou_amodal_after: float
+    loss_history: np.ndarray
+    num_iterations: int
+    seconds: float
+
+
+def posed_pca_basis(mean_rest: np.ndarray, components_rest: np.ndarray, shape_displacement: np.ndarray,
+                    blended_transforms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The posed garment as an affine function of the coefficients: P(alpha) = P_0 + sum_k alpha_k P_k.
+
+    Args:
+        mean_rest: (V, 3) PCA mean on the mean rest body, world metres.
+        components_rest: (K, V, 3) or (K, V*3) orthonormal components U_k (``GarmentPCA.components``).
+        shape_displacement: (V, 3) fixed B~_s, metres.
+        blended_transforms: (V, 4, 4) fixed rest -> posed per-vertex transforms sum_j w~_j T_j
+            (``garverse.body.anny_body.blend_transforms`` of the transferred weights).
+    Returns:
+        (P_0 (V, 3) float64 = LBS(mean + B~_s), P_k (K, V, 3) float64 = A_R U_k), world metres.
+    """
+    mean = np.asarray(mean_rest, dtype=np.float64)
+    comps = np.asarray(components_rest, dtype=np.float64).reshape(-1, *mean.shape)
+    a = np.asarray(blended_transforms, dtype=np.float64)
+    if a.shape != (len(mean), 4, 4) or np.shape(shape_displacement) != mean.shape:
+        raise ValueError("need mean (V, 3), shape displacement (V, 3) and transforms (V, 4, 4)")
+    rot = a[:, :3, :3]
+    posed_mean = np.einsum("vij,vj->vi", rot, mean + np.asarray(shape_displacement, np.float64)) + a[:, :3, 3]
+    return posed_mean, np.einsum("vij,kvj->kvi", rot, comps)
+
+
+@dataclass(frozen=True)
+class _FitTargets:
+    """The masks at the fit raster: camera (padded to whole blocks), size, v and o fractions."""
+
+    camera: PerspectiveCamera
+    size: tuple[int, int]
+    visible: torch.Tensor
+    outside: torch.Tensor
+
+
+def _fit_targets(camera: PerspectiveCamera, mask_visible: np.ndarray, mask_amodal: np.ndarray,
+                 max_side_px: int) -> _FitTargets:
+    """Block-average the masks by the least integer factor f bringing the long side to <= max_side_px.
+
+    The image is padded to whole f x f blocks (the camera's image plane grows to match, so fit
+    pixel (i, j) is exactly the block [f i, f (i + 1)) x [f j, f (j + 1))); padding counts as
+    neither visible nor outside, like hidden pixels.
+    """
+    h, w = camera.height, camera.width
+    f = max(1, math.ceil(max(h, w) / max_side_px))
+    hh, ww = math.ceil(h / f) * f, math.ceil(w / f) * f
+    vis = np.zeros((hh, ww), np.float32)
+    out = np.zeros((hh, ww), np.float32)
+    vis[:h, :w] = mask_visible
+    out[:h, :w] = ~(mask_amodal | mask_visible)
+    blocks = lambda m: m.reshape(hh // f, f, ww // f, f).mean(axis=(1, 3))  # noqa: E731
+    return _FitTargets(replace(camera, width=ww, height=hh), (hh // f, ww // f),
+                       torch.from_numpy(blocks(vis)), torch.from_numpy(blocks(out)))
+
+
+def soft_iou_loss(silhouette: torch.Tensor, visible: torch.Tensor, outside: torch.Tensor) -> torch.Tensor:
+    """E_sil = 1 - sum v S / (sum v + sum o S) (module docstring); all (H, W), v and o in [0, 1]."""
+    inter = (visible * silhouette).sum()
+    return 1.0 - inter / (visible.sum() + (outside * silhouette).sum()).clamp_min(1e-12)
+
+
+def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficients_init: np.ndarray,
+                   component_stds: np.ndarray, shape_displacement: np.ndarray, blended_transforms: np.ndarray,
+                   faces: np.ndarray, camera: PerspectiveCamera, mask_visible: np.ndarray, mask_amodal: np.ndarray,
+                   config: SilhouetteFitConfig = SilhouetteFitConfig()) -> SilhouetteFitResult:
+    """Fit PCA coefficients, a translation and a scale of a posed garment to its masks (module docstring).
+
+    Args:
+        mean_rest, components_rest, shape_displacement, blended_transforms: the garment model and
+            its fixed posing, as in :func:`posed_pca_basis` (rest frame of the mean body, metres).
+        coefficients_init: (K,) initial alpha (raw coefficients).
+        component_stds: (K,) > 0 per-component std sigma_k = singular_value_k / sqrt(N - 1) of the
+            PCA's N training garments.
+        faces: (F, 3) int garment faces.
+        camera: the photo's camera (OpenCV pinhole, world metres).
+        mask_visible: (camera.height, camera.width) bool, where the garment is seen.
+        mask_amodal: same shape, bool: visible plus where it is hidden (behind arms, another
+            garment); a visible pixel is taken as amodal too.
+        config: settings.
+    Returns:
+        The fitted garment and its before / after IoUs.
+    Raises:
+        ValueError: shapes disagree, a std is not positive, or the visible mask is empty.
+    """
+    t0 = time.perf_counter()
+    posed_mean, posed_comps = posed_pca_basis(mean_rest, components_rest, shape_displacement, blended_transforms)
+    stds = np.asarray(component_stds, dtype=np.float64)
+    alpha0 = np.asarray(coefficients_init, dtype=np.float64)
+    if alpha0.shape != (len(posed_comps),) or stds.shape != alpha0.shape or np.any(stds <= 0):
+        raise ValueError("need (K,) initial coefficients and (K,) positive component stds")
+    vis, amo = np.asarray(mask_visible, dtype=bool), np.asarray(mask_amodal, dtype=bool)
+    if vis.shape != (camera.height, camera.width) or amo.shape != vis.shape:
+        raise ValueError(f"masks must be {(camera.height, camera.width)}, got {vis.shape} and {amo.shape}")
+    if not vis.any():
+        raise ValueError("the visible mask is empty: nothing to fit")
+    targets = _fit_targets(camera, vis, amo, config.max_side_px)
+
+    dt = torch.float32
+    p0 = torch.as_tensor(posed_mean, dtype=dt)
+    basis = torch.as_tensor(posed_comps.reshape(len(posed_comps), -1) * stds[:, None], dtype=dt)  # per unit z
+    initial = posed_mean + np.tensordot(alpha0, posed_comps, axes=1)
+    centre_np = initial.mean(axis=0)
+    centre = torch.as_tensor(centre_np, dtype=dt)
+    z = torch.tensor(alpha0 / stds, dtype=dt, requires_grad=True)
+    t_norm = torch.zeros(3, dtype=dt, requires_grad=config.free_translation)
+    s_norm = torch.zeros((), dtype=dt, requires_grad=config.free_scale)
+    faces_t = torch.as_tensor(np.asarray(faces), dtype=torch.long)
+
+    def place(z_, t_, s_):
+        posed = p0 + (z_ @ basis).reshape(p0.shape)
+        return centre + torch.exp(s_ * config.log_scale_prior) * (posed - centre) + t_ * config.translation_prior_m
+
+    def hard_ious(vertices: np.ndarray) -> tuple[float, float]:
+        m = hard_silhouette(vertices, faces, camera)
+        return mask_iou(m, vis), mask_iou(m, amo | vis)
+
+    iou_vis0, iou_amo0 = hard_ious(initial)
+    params = [p for p in (z, t_norm, s_norm) if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=config.learning_rate)
+    lr_decay = (config.final_learning_rate / config.learning_rate) ** (1.0 / max(config.iterations - 1, 1))
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, lr_decay)
+    history = np.zeros(config.iterations)
+    for it in range(config.iterations):
+        sigma = config.sigma.at(it, config.iterations)
+        opt.zero_grad()
+        sil = soft_silhouette(place(z, t_norm, s_norm), faces_t, targets.camera, targets.size, sigma,
+                              edges=config.edges, aggregation=config.aggregation, cutoff_sigmas=config.cutoff_sigmas)
+        loss = (config.silhouette_weight * soft_iou_loss(sil, targets.visible, targets.outside)
+                + config.coefficient_prior_weight * (z * z).sum()
+                + config.placement_prior_weight * ((t_norm * t_norm).sum() + s_norm * s_norm))
+        loss.backward()
+        opt.step()
+        sched.step()
+        history[it] = float(loss.detach())
+
+    # the fitted parameters, with the returned mesh evaluated in float64
+    alpha = z.detach().double().numpy() * stds
+    translation = t_norm.detach().double().numpy() * config.translation_prior_m
+    scale = math.exp(float(s_norm.detach()) * config.log_scale_prior)
+    vertices = centre_np + scale * (posed_mean + np.tensordot(alpha, posed_comps, axes=1) - centre_np) + translation
+    iou_vis1, iou_amo1 = hard_ious(vertices)
+    seconds = time.perf_counter() - t0
+    logger.info("silhouette fit: IoU visible %.3f -> %.3f, amodal %.3f -> %.3f, %d iterations, %.2f s",
+                iou_vis0, iou_vis1, iou_amo0, iou_amo1, config.iterations, seconds)
+    return SilhouetteFitResult(alpha, translation, scale, vertices, iou_vis0, iou_vis1, iou_amo0, iou_amo1,
+                               history, config.iterations, seconds)
