@@ -29,6 +29,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="PNG garment label image overriding the garment masks (1 upper, 2 lower, 3 full); one photo only")
     p.add_argument("--person-mask", default=None, help="PNG person mask overriding the automatic one; one photo only")
     p.add_argument("--max-side", type=int, default=None, help="longest side processed (larger photos are downscaled)")
+    p.add_argument("--no-fit", action="store_true", help="skip the silhouette fit (the plain LBS-posed garments)")
     p.add_argument("--coarse-model", default=None,
                    help="coarse estimator checkpoint (garverse train coarse); default: each category's template")
     p.set_defaults(run=run)
@@ -62,6 +63,8 @@ def run(args) -> int:
     if (args.mask or args.person_mask) and len(photos) != 1:
         raise ValueError("--mask / --person-mask go with exactly one photo")
     base = ReconstructConfig(coarse_model=args.coarse_model)
+    if args.no_fit:
+        base = dataclasses.replace(base, silhouette_fit=None)
     if args.coarse_model and not Path(args.coarse_model).is_file():
         raise ValueError(f"--coarse-model {args.coarse_model}: no such file")
     if args.max_side:

@@ -36,10 +36,14 @@ import numpy as np
 from garverse.core.categories import category_spec, validate_category
 from garverse.core.mesh import TriMesh
 from garverse.recon.body_stage import BodyStageConfig, BodyStageResult, camera_in_original_pixels, process_photo
+from garverse.recon.silhouette_fit import SilhouetteFitConfig
 from garverse.vision.categories import GarmentGuess, guess_categories
 
 logger = logging.getLogger(__name__)
 
+#: The silhouette fit of ``garverse reconstruct``: fewer iterations on a coarser raster than the
+#: fit's defaults (100 at <= 192 px, ~7 s a garment on one thread), to keep a photo within seconds.
+RECONSTRUCT_FIT = SilhouetteFitConfig(iterations=40, max_side_px=128)
 #: Layering order: garments of a lower rank are put on first (worn under the others).
 LAYER_RANK = {"lower": 0, "upper": 1, "full": 2}
 #: Colours (sRGB) of the garments in the overlay and the views, by region.
@@ -56,6 +60,9 @@ class ReconstructConfig:
     coarse_model: str | None = None
     """A ``garverse train coarse`` checkpoint (``coarse_estimator.safetensors``): the T-posed
     garment is then G(alpha) with alpha predicted from the photo; None: the category's template."""
+    silhouette_fit: SilhouetteFitConfig | None = field(default_factory=lambda: RECONSTRUCT_FIT)
+    """Refine each garment so its projection matches its masks (``recon.silhouette_fit``): its PCA
+    coefficients when a coarse model gives a PCA basis, and a small translation and scale; None: off."""
     skin_smoothing_iterations: int = 10
     """Diffusion of the transferred skinning weights over the garment (as the dataset's)."""
     views_size: int = 320
@@ -76,6 +83,8 @@ class ReconstructedGarment:
         skin_weights: (V, J) transferred weights W~.
         coefficients: PCA coefficients of G, or None when G is the template (no coarse model).
         source: where G came from: "template" or the coarse model's path.
+        fit: the silhouette fit's summary (IoUs before / after, translation, scale, seconds), or
+            None when it was off or could not run (then ``fit_skipped`` says why).
     """
 
     guess: GarmentGuess
@@ -86,6 +95,8 @@ class ReconstructedGarment:
     skin_weights: np.ndarray
     coefficients: np.ndarray | None
     source: str
+    fit: dict | None = None
+    fit_skipped: str | None = None
 
 
 @dataclass
@@ -146,20 +157,41 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
         t = time.perf_counter()
         tmpl = get_template(g.category)
         faces = tmpl.mesh.faces
-        coefficients, source = None, "template"
+        coefficients, source, pca = None, "template", None
         if estimator is not None and g.category in estimator.config.categories:
             coefficients, g_tpose = estimate_coarse(estimator, res, g)
-            source = str(config.coarse_model)
+            stds = estimator.model.pca[g.category].coefficient_scale.detach().double().numpy()
+            source, pca = str(config.coarse_model), (estimator.pca_models[g.category], stds)
         else:
             g_tpose = tmpl.mesh.vertices.copy()
         tr = transfer_skinning(g_tpose, faces, mean.vertices_rest, mean.skin_weights, config.skin_smoothing_iterations)
         posed = pose_garment(g_tpose, faces, ctx, bone_t, None, config.skin_smoothing_iterations, tr)
+        fit, skipped = None, "off" if config.silhouette_fit is None else None
+        if config.silhouette_fit is not None:
+            t_fit = time.perf_counter()
+            try:
+                fitted = fit_garment_silhouette(res, g, g_tpose, coefficients, pca, tr, ctx, mean, bone_t, faces,
+                                                config.silhouette_fit)
+            except ValueError as exc:  # e.g. an empty visible mask: nothing to fit to
+                skipped = str(exc)
+            else:
+                posed = fitted.vertices_world
+                if coefficients is not None:
+                    coefficients = fitted.coefficients
+                    g_tpose = pca[0].decode(coefficients)
+                fit = {"iou_visible": [round(fitted.iou_visible_before, 4), round(fitted.iou_visible_after, 4)],
+                       "iou_amodal": [round(fitted.iou_amodal_before, 4), round(fitted.iou_amodal_after, 4)],
+                       "translation_m": [round(float(x), 5) for x in fitted.translation_m],
+                       "scale": round(float(fitted.scale), 5), "iterations": fitted.num_iterations,
+                       "seconds": round(fitted.seconds, 3)}
+            timings[f"fit.{g.category}"] = time.perf_counter() - t_fit
         posed = resolve_collisions(posed, body_posed, body.faces)
         for inner in posed_so_far:  # worn over the garments put on before it
             posed = layer_over(posed, inner.vertices, inner.faces)
         w = torch.as_tensor(tr.skin_weights)
         rest_v = inverse_lbs(torch.as_tensor(posed)[None], w, bone_t.double()[None])[0].numpy()
-        garments.append(ReconstructedGarment(g, g_tpose, posed, rest_v, faces, tr.skin_weights, coefficients, source))
+        garments.append(ReconstructedGarment(g, g_tpose, posed, rest_v, faces, tr.skin_weights, coefficients, source,
+                                             fit, skipped))
         posed_so_far.append(TriMesh(posed, faces))
         timings[f"garment.{g.category}"] = time.perf_counter() - t
     return PersonReconstruction(res, garments, state.vertices_rest[0].double().numpy(), body_posed,
@@ -195,6 +227,33 @@ def estimate_coarse(estimator, res: BodyStageResult, guess: GarmentGuess) -> tup
         verts = model.decode(alpha, guess.category)[0]
     k = model.pca[guess.category].components.shape[0]
     return alpha[0, :k].double().numpy(), verts.double().numpy()
+
+
+def fit_garment_silhouette(res: BodyStageResult, guess: GarmentGuess, g_tpose: np.ndarray,
+                           coefficients: np.ndarray | None, pca, skinning, ctx, mean, bone_transforms, faces,
+                           config: SilhouetteFitConfig):
+    """Step 4: the silhouette fit of one posed garment to its visible / amodal masks. With a PCA
+    model (``pca`` = (GarmentPCA, (K,) per-component stds), from the coarse estimator) its
+    coefficients are free; without one (None), the template is the whole model (no components) and
+    only the placement (translation, scale) moves."""
+    import torch
+
+    from garverse.body.anny_body import blend_transforms
+    from garverse.recon.silhouette_fit import fit_silhouette
+
+    shape_disp = skinning.transfer_displacement(ctx.vertices_rest - mean.vertices_rest)
+    blended = blend_transforms(torch.as_tensor(skinning.skin_weights),
+                               bone_transforms.double()[None])[0].numpy()
+    if pca is not None:
+        pca, stds = pca
+        mean_rest, comps, alpha0 = pca.mean, pca.components, coefficients
+    else:
+        stds = np.zeros(0)
+        mean_rest, comps, alpha0 = g_tpose, np.zeros((0, *g_tpose.shape)), np.zeros(0)
+    vis = getattr(res.masks, f"{guess.region}_visible")
+    amodal = getattr(res.masks, f"{guess.region}_amodal") | vis
+    return fit_silhouette(mean_rest, comps, alpha0, stds, shape_disp, blended, faces, res.fit.camera, vis, amodal,
+                          config)
 
 
 # ------------------------------------------------------------------------------------------ output
@@ -330,6 +389,7 @@ def write_person(rec: PersonReconstruction, out_dir: str | os.PathLike, config: 
                 "coarse_source": g.source,
                 "coefficients": None if g.coefficients is None else [float(a) for a in g.coefficients],
                 "silhouette_iou": {k2: round(v, 4) for k2, v in ious[k].items()},
+                "silhouette_fit": g.fit, "silhouette_fit_skipped": g.fit_skipped,
                 "files": {kind: F.garment(c, kind) for kind in ("ply", "obj", "glb", "silhouette")},
                 "boundaries": {b.name: b.vertex_indices.tolist() for b in tmpl.boundaries},
             })

@@ -234,7 +234,7 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
 
     dt = torch.float32
     p0 = torch.as_tensor(posed_mean, dtype=dt)
-    basis = torch.as_tensor(posed_comps.reshape(len(posed_comps), -1) * stds[:, None], dtype=dt)  # per unit z
+    basis = torch.as_tensor(posed_comps.reshape(len(posed_comps), posed_mean.size) * stds[:, None], dtype=dt)  # per unit z
     initial = posed_mean + np.tensordot(alpha0, posed_comps, axes=1)
     centre_np = initial.mean(axis=0)
     centre = torch.as_tensor(centre_np, dtype=dt)
