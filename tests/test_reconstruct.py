@@ -147,7 +147,7 @@ def test_reconstruct_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
 def test_reconstruct_with_a_trained_coarse_model(mini_synth_run, tmp_path):
     """A (smoke-)trained coarse estimator plugs in: the skirt comes from G(alpha) predicted from the
     photo (coefficients reported, the T-posed garment equal to the model's decoding), the top, which
-    the model has no head for, from its template."""
+    the model has no head for, from the shipped statistical model (its mean, then fitted)."""
     from garverse.models.coarse import load_coarse_estimator
     from garverse.recon.reconstruct import ReconstructConfig, reconstruct_person
     from garverse.recon.body_stage import process_photo
@@ -163,4 +163,21 @@ def test_reconstruct_with_a_trained_coarse_model(mini_synth_run, tmp_path):
     assert skirt.guess.category == "skirt" and skirt.source == str(ckpt) and skirt.coefficients is not None
     model, _, pca = load_coarse_estimator(ckpt)
     np.testing.assert_allclose(skirt.vertices_tpose, pca["skirt"].decode(skirt.coefficients), atol=1e-5)
-    assert top.source == "template" and top.coefficients is None
+    assert top.source == "pca_mean" and top.coefficients is not None  # the shipped statistical model
+
+
+def test_shipped_pca_models_match_their_templates_topology():
+    """Every category ships a statistical garment model (Eq. 4) in template topology, with its
+    provenance; decoding is linear and its stds are the data's spread."""
+    from garverse.core.categories import CATEGORIES
+    from garverse.garment.pca import load_shipped_pca
+    from garverse.garment.templates import get_template
+
+    for c in CATEGORIES:
+        model, stds = load_shipped_pca(c)
+        assert model.mean.shape == get_template(c).mesh.vertices.shape
+        assert stds.shape == (model.num_components,) and (stds > 0).all()
+        comps = model.components.astype(np.float64)
+        np.testing.assert_allclose(comps @ comps.T, np.eye(model.num_components), atol=1e-5)  # orthonormal
+        a = np.arange(1, model.num_components + 1) * 0.01
+        np.testing.assert_allclose(model.encode(model.decode(a)), a, atol=1e-6)

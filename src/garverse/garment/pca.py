@@ -8,6 +8,7 @@ orthonormal components U. 32 components by default; fewer when the database is s
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,3 +87,30 @@ def reconstruction_error_mm(model: GarmentPCA, garments: np.ndarray) -> dict[str
     err = np.linalg.norm(model.decode(model.encode(x)) - x, axis=-1) * 1000.0
     return {"mean_mm": float(err.mean()), "max_mm": float(err.max()),
             "per_garment_mean_mm": [float(e) for e in err.mean(axis=1)]}
+
+
+def component_stds(model: GarmentPCA, num_garments: int) -> np.ndarray:
+    """(K,) standard deviation of each coefficient over the N garments the model was fitted on:
+    sigma_k = s_k / sqrt(N - 1) (s_k the singular values of the centred data)."""
+    return np.asarray(model.singular_values, np.float64) / np.sqrt(max(int(num_garments) - 1, 1))
+
+
+def shipped_pca_dir() -> Path:
+    from importlib import resources
+
+    return Path(str(resources.files("garverse"))) / "assets" / "pca"
+
+
+@functools.lru_cache(maxsize=None)
+def load_shipped_pca(category: str) -> tuple[GarmentPCA, np.ndarray] | None:
+    """The shipped statistical garment model of ``category`` (``assets/pca/<category>.npz``, made as
+    its ``provenance.json`` says) and its per-component stds; None when none is shipped."""
+    import json
+
+    cat = validate_category(category)
+    path = shipped_pca_dir() / f"{cat}.npz"
+    if not path.is_file():
+        return None
+    prov = json.loads((shipped_pca_dir() / "provenance.json").read_text())
+    model = GarmentPCA.load(path)
+    return model, component_stds(model, prov["models"][cat]["num_garments"])

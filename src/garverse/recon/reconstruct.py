@@ -30,6 +30,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -57,6 +58,10 @@ class ReconstructConfig:
 
     body: BodyStageConfig = field(default_factory=BodyStageConfig)
     """The body stage (person choice, processing size, body fit)."""
+    garment_model: Literal["pca", "template"] = "pca"
+    """Without a coarse model: start from the category's mean garment of the shipped statistical
+    model (``assets/pca``, Eq. 4 at alpha = 0; the silhouette fit then moves its coefficients), or
+    from its template (the garment program's default style; the fit moves only its placement)."""
     coarse_model: str | None = None
     """A ``garverse train coarse`` checkpoint (``coarse_estimator.safetensors``): the T-posed
     garment is then G(alpha) with alpha predicted from the photo; None: the category's template."""
@@ -82,7 +87,8 @@ class ReconstructedGarment:
         faces: (F, 3) template faces.
         skin_weights: (V, J) transferred weights W~.
         coefficients: PCA coefficients of G, or None when G is the template (no coarse model).
-        source: where G came from: "template" or the coarse model's path.
+        source: where G came from: "template", "pca_mean" (the shipped statistical model's mean,
+            coefficients then fitted to the silhouette) or the coarse model's path.
         fit: the silhouette fit's summary (IoUs before / after, translation, scale, seconds), or
             None when it was off or could not run (then ``fit_skipped`` says why).
     """
@@ -133,6 +139,7 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
 
     from garverse.body.anny_body import get_body, inverse_lbs
     from garverse.garment.bodyfit import body_context, mean_body_context
+    from garverse.garment.pca import load_shipped_pca
     from garverse.garment.posing import layer_over, pose_garment, resolve_collisions
     from garverse.garment.skinning import transfer_skinning
     from garverse.garment.templates import get_template
@@ -158,10 +165,14 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
         tmpl = get_template(g.category)
         faces = tmpl.mesh.faces
         coefficients, source, pca = None, "template", None
+        shipped = load_shipped_pca(g.category) if config.garment_model == "pca" else None
         if estimator is not None and g.category in estimator.config.categories:
             coefficients, g_tpose = estimate_coarse(estimator, res, g)
             stds = estimator.model.pca[g.category].coefficient_scale.detach().double().numpy()
             source, pca = str(config.coarse_model), (estimator.pca_models[g.category], stds)
+        elif shipped is not None:  # the category's mean garment G(0) (Eq. 4), coefficients fitted below
+            pca, source = shipped, "pca_mean"
+            coefficients, g_tpose = np.zeros(shipped[0].num_components), shipped[0].mean.astype(np.float64)
         else:
             g_tpose = tmpl.mesh.vertices.copy()
         tr = transfer_skinning(g_tpose, faces, mean.vertices_rest, mean.skin_weights, config.skin_smoothing_iterations)
