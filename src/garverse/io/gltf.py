@@ -98,6 +98,7 @@ def write_skinned_glb(path: str | os.PathLike, vertices_rest: np.ndarray, faces:
     if pad > 0:
         joints = np.pad(joints, ((0, 0), (0, pad)))
         weights = np.pad(weights, ((0, 0), (0, pad)))
+    joints[weights == 0] = 0  # glTF: unused influences name joint 0 (validator ACCESSOR_JOINTS_USED_ZERO_WEIGHT)
     joints = joints.astype(np.uint16)
     weights = weights.astype(np.float32)
     indices = f.astype(np.uint32).ravel()
