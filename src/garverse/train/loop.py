@@ -121,7 +121,7 @@ BASE = TrainConfig()
 SMOKE = dataclasses.replace(BASE, steps=3, batch_size=4, log_every=1, val_every=3, checkpoint_every=3,
                             schedule=LrSchedule("constant"), show_progress=False)
 #: The shipped training run (docs/training.md: dataset size and time).
-SHIP = dataclasses.replace(BASE, steps=20000, batch_size=16, log_every=50, val_every=1000, checkpoint_every=1000,
+SHIP = dataclasses.replace(BASE, steps=10000, batch_size=16, log_every=50, val_every=1000, checkpoint_every=1000,
                            schedule=LrSchedule("cosine", warmup_steps=500))
 TRAIN_PRESETS: dict[str, TrainConfig] = {"smoke": SMOKE, "ship": SHIP}
 
