@@ -42,7 +42,7 @@ def main() -> None:
 
     import torch
 
-    from garverse.body.anny_body import blend_transforms, get_body
+    from garverse.body.anny_body import get_body
     from garverse.core.categories import category_spec
     from garverse.core.mesh import TriMesh
     from garverse.garment.bodyfit import body_context, mean_body_context
@@ -55,8 +55,7 @@ def main() -> None:
     from garverse.geometry.metrics import boundary_iou, surface_metrics
     from garverse.io.render_view import read_render_view
     from garverse.io.synth_items import read_synth_index
-    from garverse.recon.reconstruct import RECONSTRUCT_FIT
-    from garverse.recon.silhouette_fit import fit_silhouette
+    from garverse.recon.reconstruct import RECONSTRUCT_FIT, fit_garment_silhouette
     from garverse.render.soft_silhouette import hard_silhouette
 
     index = read_synth_index(args.synth_dir)
@@ -116,15 +115,9 @@ def main() -> None:
                     posed = resolve_collisions(pose_garment(g, tmpl.mesh.faces, ctx, bone_t, None, 10, tr),
                                                body_posed, body.faces)
                     results.setdefault(cat, {}).setdefault(name, []).append(score(posed, item.garment_posed, tmpl, view))
-                    shape_disp = tr.transfer_displacement(ctx.vertices_rest - mean.vertices_rest)
-                    blended = blend_transforms(torch.as_tensor(tr.skin_weights), bone_t.double()[None])[0].numpy()
-                    if alpha is None:
-                        mean_rest, comps, a0, stds = g, np.zeros((0, *g.shape)), np.zeros(0), np.zeros(0)
-                    else:
-                        model, stds = basis[name]
-                        mean_rest, comps, a0 = model.mean, model.components, alpha
-                    fitted = fit_silhouette(mean_rest, comps, a0, stds, shape_disp, blended, tmpl.mesh.faces,
-                                            view.camera, view.mask_visible, view.mask_amodal, fit_cfg)
+                    fitted = fit_garment_silhouette(g, alpha, None if alpha is None else basis[name], tr, ctx, mean,
+                                                    bone_t, tmpl.mesh.faces, view.camera, view.mask_visible,
+                                                    view.mask_amodal, fit_cfg)
                     posed_fit = resolve_collisions(fitted.vertices_world, body_posed, body.faces)
                     results[cat].setdefault(f"c_{name[2:]}_fit", []).append(
                         score(posed_fit, item.garment_posed, tmpl, view))

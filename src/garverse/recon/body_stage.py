@@ -139,7 +139,7 @@ def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageCo
     t = time.perf_counter()
     if person_mask_path is not None:
         user = read_mask(person_mask_path, image.original_size) > 0
-        person_mask = _resize_mask(user, image.size)
+        person_mask = resize_mask(user, image.size)
     elif image.alpha is not None:
         person_mask = image.alpha & _largest_component_near(obs.mask >= MASK_THRESHOLD, obs.landmark_box) \
             if (obs.mask >= MASK_THRESHOLD).any() else image.alpha
@@ -158,7 +158,7 @@ def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageCo
     _, torso_m, legs_m = body_part_masks(fit, body.faces, body.skin_weights.numpy(), body.bone_labels, image.size)
     if garment_mask_path is not None:
         labels = read_mask(garment_mask_path, image.original_size)
-        masks = masks_from_labels(_resize_mask(labels, image.size))
+        masks = masks_from_labels(resize_mask(labels, image.size))
     else:
         masks = garment_masks(image.rgb, person_mask, uv, vis, torso_m, legs_m)
     timings["garment_masks"] = time.perf_counter() - t
@@ -167,7 +167,8 @@ def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageCo
                            obs.left_right_corrected)
 
 
-def _resize_mask(m: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def resize_mask(m: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``m`` (H, W) resized to ``size`` (W, H) by nearest neighbour (bool stays bool)."""
     from PIL import Image
 
     if (m.shape[1], m.shape[0]) == tuple(size):

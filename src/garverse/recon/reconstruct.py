@@ -36,7 +36,8 @@ import numpy as np
 
 from garverse.core.categories import category_spec, validate_category
 from garverse.core.mesh import TriMesh
-from garverse.recon.body_stage import BodyStageConfig, BodyStageResult, camera_in_original_pixels, process_photo
+from garverse.recon.body_stage import (BodyStageConfig, BodyStageResult, camera_in_original_pixels, process_photo,
+                                       resize_mask)
 from garverse.recon.silhouette_fit import SilhouetteFitConfig
 from garverse.vision.categories import GarmentGuess, guess_categories
 
@@ -181,8 +182,9 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
         if config.silhouette_fit is not None:
             t_fit = time.perf_counter()
             try:
-                fitted = fit_garment_silhouette(res, g, g_tpose, coefficients, pca, tr, ctx, mean, bone_t, faces,
-                                                config.silhouette_fit)
+                fitted = fit_garment_silhouette(g_tpose, coefficients, pca, tr, ctx, mean, bone_t, faces,
+                                                res.fit.camera, getattr(res.masks, f"{g.region}_visible"),
+                                                getattr(res.masks, f"{g.region}_amodal"), config.silhouette_fit)
             except ValueError as exc:  # e.g. an empty visible mask: nothing to fit to
                 skipped = str(exc)
             else:
@@ -240,13 +242,13 @@ def estimate_coarse(estimator, res: BodyStageResult, guess: GarmentGuess) -> tup
     return alpha[0, :k].double().numpy(), verts.double().numpy()
 
 
-def fit_garment_silhouette(res: BodyStageResult, guess: GarmentGuess, g_tpose: np.ndarray,
-                           coefficients: np.ndarray | None, pca, skinning, ctx, mean, bone_transforms, faces,
+def fit_garment_silhouette(g_tpose: np.ndarray, coefficients: np.ndarray | None, pca, skinning, ctx, mean,
+                           bone_transforms, faces, camera, mask_visible: np.ndarray, mask_amodal: np.ndarray,
                            config: SilhouetteFitConfig):
-    """Step 4: the silhouette fit of one posed garment to its visible / amodal masks. With a PCA
-    model (``pca`` = (GarmentPCA, (K,) per-component stds), from the coarse estimator) its
-    coefficients are free; without one (None), the template is the whole model (no components) and
-    only the placement (translation, scale) moves."""
+    """Step 4: the silhouette fit of one posed garment to its visible / amodal masks (``camera``'s
+    pixels). With a PCA model (``pca`` = (GarmentPCA, (K,) per-component stds)) its coefficients are
+    free, starting from ``coefficients``; without one (None), ``g_tpose`` is the whole model (no
+    components) and only the placement (translation, scale) moves."""
     import torch
 
     from garverse.body.anny_body import blend_transforms
@@ -261,10 +263,8 @@ def fit_garment_silhouette(res: BodyStageResult, guess: GarmentGuess, g_tpose: n
     else:
         stds = np.zeros(0)
         mean_rest, comps, alpha0 = g_tpose, np.zeros((0, *g_tpose.shape)), np.zeros(0)
-    vis = getattr(res.masks, f"{guess.region}_visible")
-    amodal = getattr(res.masks, f"{guess.region}_amodal") | vis
-    return fit_silhouette(mean_rest, comps, alpha0, stds, shape_disp, blended, faces, res.fit.camera, vis, amodal,
-                          config)
+    return fit_silhouette(mean_rest, comps, alpha0, stds, shape_disp, blended, faces, camera, mask_visible,
+                          mask_amodal | mask_visible, config)
 
 
 # ------------------------------------------------------------------------------------------ output
@@ -284,23 +284,19 @@ def render_labels(rec: PersonReconstruction, camera, alone: int | None = None) -
     return render_gbuffer(meshes, camera).labels
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    from garverse.geometry.iou import mask_iou
-
-    return float(mask_iou(a, b))
-
-
 def silhouette_report(rec: PersonReconstruction) -> tuple[list[dict], np.ndarray]:
     """Per garment: IoU of its projected visible silhouette with its visible mask and of its amodal
     silhouette with its amodal mask (processed pixels); and the scene's label map."""
+    from garverse.geometry.iou import mask_iou
+
     labels = render_labels(rec, rec.body.fit.camera)
     out = []
     for k, g in enumerate(rec.garments):
         region = g.guess.region
         vis = labels == k + 2
         amodal = render_labels(rec, rec.body.fit.camera, alone=k) > 0
-        out.append({"visible": _iou(vis, getattr(rec.body.masks, f"{region}_visible")),
-                    "amodal": _iou(amodal, getattr(rec.body.masks, f"{region}_amodal"))})
+        out.append({"visible": float(mask_iou(vis, getattr(rec.body.masks, f"{region}_visible"))),
+                    "amodal": float(mask_iou(amodal, getattr(rec.body.masks, f"{region}_amodal")))})
     return out, labels
 
 
@@ -334,14 +330,6 @@ def views_image(rec: PersonReconstruction, size: int) -> np.ndarray:
     meshes += [(TriMesh(g.vertices_posed, g.faces), REGION_COLOURS[g.guess.region]) for g in rec.garments]
     tiles = [render_mesh_thumbnail(meshes, view=v, size=size) for v in ("front", "left", "back")]
     return contact_sheet(tiles, ["front", "side (left)", "back"], cols=3)
-
-
-def _upscale_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    from PIL import Image
-
-    if (mask.shape[1], mask.shape[0]) == tuple(size):
-        return mask
-    return np.asarray(Image.fromarray(mask.astype(np.uint8) * 255).resize(size, Image.NEAREST)) > 127
 
 
 def write_person(rec: PersonReconstruction, out_dir: str | os.PathLike, config: ReconstructConfig,
@@ -391,7 +379,7 @@ def write_person(rec: PersonReconstruction, out_dir: str | os.PathLike, config: 
             write_skinned_glb(tmp / F.garment(c, "glb"), g.vertices_rest, g.faces, g.skin_weights, body.bone_labels,
                               body.bone_parents, rec.rest_bone_frames, rec.bone_transforms, c,
                               (*REGION_COLOURS[g.guess.region], 1.0))
-            vis = _upscale_mask(labels == k + 2, img.original_size)
+            vis = resize_mask(labels == k + 2, img.original_size)
             write_png(tmp / F.garment(c, "silhouette"), vis.astype(np.uint8) * 255)
             tmpl = get_template(c)
             report["garments"].append({
