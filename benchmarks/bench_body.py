@@ -27,6 +27,7 @@ machine, so the process CPU time of each photo and the load average are printed 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -89,7 +90,7 @@ def _joints_camera(body, params, world_to_camera) -> np.ndarray:
     return j @ w2c[:3, :3].T + w2c[:3, 3]
 
 
-def run_synthetic(root: Path, out: Path) -> None:
+def run_synthetic(root: Path, out: Path, garment_masks: str = "parser", per_category: int | None = None) -> None:
     from garverse.body.anny_body import get_body
     from garverse.geometry.iou import box_iou
     from garverse.core.body import BodyParams
@@ -98,6 +99,16 @@ def run_synthetic(root: Path, out: Path) -> None:
     body = get_body()
     rows = []
     views = sorted(root.glob("fine/*/*/renders/view_*/image.png"))
+    if per_category is not None:  # the first N samples of each category
+        keep = {}
+        for v in views:
+            sample = v.parent.parent.parent
+            keep.setdefault(sample.parent.name, [])
+            if sample not in keep[sample.parent.name]:
+                keep[sample.parent.name].append(sample)
+        chosen = {s for ss in keep.values() for s in ss[:per_category]}
+        views = [v for v in views if v.parent.parent.parent in chosen]
+    stage = BodyStageConfig(garment_masks=garment_masks)
     if not views:
         raise SystemExit(f"no renders under {root}/fine/*/*/renders/view_*/image.png")
     for img_path in views:
@@ -107,7 +118,7 @@ def run_synthetic(root: Path, out: Path) -> None:
         key = f"{cat}/{sample.name}/{view.name}"
         labels = np.asarray(Image.open(view / "labels.png"))
         try:
-            res = process_photo(img_path, BodyStageConfig())
+            res = process_photo(img_path, stage)
             # backgrounds are real photos that may show people (the astronaut): like COCO's
             # annotation, the truth names the person to evaluate -- the one whose landmark box
             # best overlaps the rendered person's box
@@ -117,7 +128,7 @@ def run_synthetic(root: Path, out: Path) -> None:
             best = int(np.argmax(overlaps))
             if best != 0:
                 print(f"{key}: {res.num_people} people found, evaluating #{best} (the rendered one)")
-                res = process_photo(img_path, BodyStageConfig(person=best))
+                res = process_photo(img_path, dataclasses.replace(stage, person=best))
             person_iou = mask_iou(res.person_mask, labels > 0)
             if person_iou < WRONG_PERSON_MASK_IOU:
                 raise ValueError(f"the rendered person was not found (person-mask IoU {person_iou:.2f} "
@@ -134,20 +145,26 @@ def run_synthetic(root: Path, out: Path) -> None:
         e, pa = mpjpe_mm(jp, jt, root_ids)
         part = CATEGORY_PART[cat]
         m = res.masks
-        if m.layout == "full":
+        vis_t = np.asarray(Image.open(view / "mask_visible.png")) > 127
+        amo_t = np.asarray(Image.open(view / "mask_amodal.png")) > 127
+        if m.source == "parser":  # the found garment that overlaps the target most (any category)
+            best = max(m.garments, key=lambda g: (g.visible & vis_t).sum(), default=None)
+            part = "parser"
+        elif m.layout == "full":
             part = "full"
         elif part == "full":  # a dress read as top + skirt
             part = "upper+lower"
 
         def pred(kind):
+            if part == "parser":
+                return getattr(best, kind) if best is not None else np.zeros_like(vis_t)
             if part == "upper+lower":
                 return getattr(m, f"upper_{kind}") | getattr(m, f"lower_{kind}")
             return getattr(m, f"{part}_{kind}")
 
-        vis_t = np.asarray(Image.open(view / "mask_visible.png")) > 127
-        amo_t = np.asarray(Image.open(view / "mask_amodal.png")) > 127
         row = {"key": key, "category": cat, "failed": False, "mpjpe_mm": e, "pa_mpjpe_mm": pa,
-               "layout": m.layout, "iou_visible": mask_iou(pred("visible"), vis_t),
+               "layout": m.layout, "found": (best.category if best is not None else None) if part == "parser"
+               else m.layout, "iou_visible": mask_iou(pred("visible"), vis_t),
                "iou_amodal": mask_iou(pred("amodal"), amo_t),
                "unseen_keypoints": len(res.fit.unseen_keypoints), "seconds": sum(
                    v for k, v in res.timings_s.items() if "." not in k)}
@@ -179,6 +196,8 @@ def main() -> None:
     ap.add_argument("--out", default="/tmp/garverse_bench_body")
     ap.add_argument("--data", default=str(DATA))
     ap.add_argument("--synthetic", default=None, help="garverse synth output directory (with renders)")
+    ap.add_argument("--garment-masks", default="parser", choices=("parser", "grabcut"))
+    ap.add_argument("--per-category", type=int, default=None, help="--synthetic: the first N samples per category")
     args = ap.parse_args()
     from garverse.core.compute import configure_threads
 
@@ -187,7 +206,7 @@ def main() -> None:
     data = Path(args.data)
     out = Path(args.out)
     if args.synthetic:
-        run_synthetic(Path(args.synthetic), out)
+        run_synthetic(Path(args.synthetic), out, args.garment_masks, args.per_category)
         return
     for name in ("coco_000000000785.jpg", "ryota.png"):
         timings: dict[str, list[float]] = {}

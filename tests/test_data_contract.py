@@ -163,6 +163,31 @@ def test_body_output_round_trip(tmp_path, rng):
     assert got.report == out.report
 
 
+def test_body_output_round_trip_with_parser_garments(tmp_path, rng):
+    from garverse.io.body_output import FoundGarment
+
+    out = _body_output(rng)
+    h, w = out.person_mask.shape
+    garments = tuple(FoundGarment(c, conf, rng.random((h, w)) > 0.5, rng.random((h, w)) > 0.4)
+                     for c, conf in (("pant", 0.8), ("coat", 0.61)))
+    report = dict(out.report, garments=[{"category": g.category, "confidence": g.confidence} for g in garments])
+    out = dataclasses.replace(out, garments=garments, parser_labels=rng.integers(0, 10, (h, w)).astype(np.uint8),
+                              parser_colour=rng.integers(0, 256, (h + 5, w, 3)).astype(np.uint8), report=report)
+    files = write_body_output(tmp_path, out)
+    write_body_report(tmp_path, out.report)
+    assert files["coat_amodal"] == "masks/coat_amodal.png" and files["parser_labels"] == "masks/parser_labels.png"
+    got = read_body_output(tmp_path)
+    assert [(g.category, g.confidence) for g in got.garments] == [("pant", 0.8), ("coat", 0.61)]
+    for a, b in zip(got.garments, garments):
+        assert np.array_equal(a.visible, b.visible) and np.array_equal(a.amodal, b.amodal)
+    assert np.array_equal(got.parser_labels, out.parser_labels)
+    (tmp_path / "masks" / "coat_visible.png").unlink()
+    with pytest.raises(RecordReadError, match="coat_visible.png: file missing"):
+        read_body_output(tmp_path)
+    with pytest.raises(ValueError, match="unknown category|not a garment category|category"):
+        layout.BODY_OUTPUT_FILES.garment_mask("hat", "visible")
+
+
 def test_body_output_reader_names_bad_files(tmp_path, rng):
     out = _body_output(rng)
     write_body_output(tmp_path, out)

@@ -48,7 +48,8 @@ def test_two_people_side_by_side_found():
 
 
 def _args(photo, out, **kw):
-    return argparse.Namespace(photo=str(photo), out=str(out), person=0, person_mask=None,
+    return argparse.Namespace(photo=str(photo), out=str(out), person=0, person_mask=None, grabcut=False,
+                              parser_model=None,
                               garment_mask=None, max_side=None, iterations=kw.get("iterations"))
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+from pathlib import Path
 import json
 import logging
 import sys
@@ -22,6 +23,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-side", type=int, default=None,
                    help="longest side processed (larger photos are downscaled, results mapped back)")
     p.add_argument("--iterations", type=int, default=None, help="body-fit L-BFGS evaluations")
+    p.add_argument("--grabcut", action="store_true",
+                   help="garment masks from GrabCut seeded by body regions, categories by rules (the earlier "
+                        "method, for comparison) instead of the learned garment parser")
+    p.add_argument("--parser-model", default=None,
+                   help="garment parser checkpoint (garverse train parser); default: the shipped parser")
     p.set_defaults(run=run)
     return p
 
@@ -31,7 +37,9 @@ def run(args) -> int:
     from garverse.recon.body_stage import BodyStageConfig, run_body_stage
 
     configure_threads()
-    cfg = BodyStageConfig(person=args.person)
+    cfg = BodyStageConfig(person=args.person, garment_masks="grabcut" if args.grabcut else "parser", parser_model=args.parser_model)
+    if args.parser_model and not Path(args.parser_model).is_file():
+        raise ValueError(f"--parser-model {args.parser_model}: no such file")
     if args.max_side:
         cfg = dataclasses.replace(cfg, max_side_px=args.max_side)
     if args.iterations:

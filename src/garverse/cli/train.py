@@ -9,6 +9,8 @@ import shlex
 #: Presets of ``garverse train coarse`` (the keys of ``garverse.train.coarse.COARSE_PRESETS``,
 #: spelled here so that building the parser does not import torch).
 COARSE_PRESET_NAMES = ("smoke", "ship")
+#: Presets of ``garverse train parser`` (``garverse.train.parser.PARSER_PRESETS``).
+PARSER_PRESET_NAMES = ("smoke", "ship")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -29,13 +31,29 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     c.add_argument("--resume", action="store_true", help="continue the run in --out from its last snapshot")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.set_defaults(run=run_coarse)
+    g = models.add_parser(
+        "parser", help="the garment parser: photo -> per-pixel garment, skin, hair, footwear labels",
+        description="Train the garment parser on the train split of real labelled photos (the CCP copy, "
+                    "shared/data/ccp) and validate it on its val split. Writes DIR/garment_parser.safetensors, "
+                    "DIR/loss_curve.png, DIR/resume.safetensors and DIR/manifest.json (docs/training.md).")
+    g.add_argument("--data", required=True, help="CCP directory (images/, labels/, labels.json, split.json)")
+    g.add_argument("--out", required=True, help="output directory (new or empty; with --resume, a run to continue)")
+    g.add_argument("--preset", choices=PARSER_PRESET_NAMES, default="ship",
+                   help="smoke: a few steps of a tiny network on a few photos (checks); ship: the shipped parser")
+    g.add_argument("--synthetic", default=None,
+                   help="also train on the render views of this synthesis's train split (garverse synth --out)")
+    g.add_argument("--steps", type=int, default=None, help="optimiser steps (overrides the preset)")
+    g.add_argument("--seed", type=int, default=None, help="seed (overrides the preset's 0)")
+    g.add_argument("--resume", action="store_true", help="continue the run in --out from its last snapshot")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.set_defaults(run=run_parser)
     return p
 
 
 def _command(args: argparse.Namespace) -> str:
     """The command line that reproduces this run."""
-    words = ["garverse", "train", "coarse", "--data", str(args.data), "--out", str(args.out), "--preset", args.preset]
-    for flag, value in (("--steps", args.steps), ("--seed", args.seed)):
+    words = ["garverse", "train", args.model, "--data", str(args.data), "--out", str(args.out), "--preset", args.preset]
+    for flag, value in (("--steps", args.steps), ("--seed", args.seed), ("--synthetic", getattr(args, "synthetic", None))):
         if value is not None:
             words += [flag, str(value)]
     return shlex.join(words + (["--resume"] if args.resume else []))
@@ -56,6 +74,34 @@ def run_coarse(args: argparse.Namespace) -> int:
     config = dataclasses.replace(config, train=dataclasses.replace(config.train, **changes))
     configure_threads(config.train.compute.num_threads)
     result = train_coarse(args.data, args.out, config, command=_command(args), resume=args.resume)
+    print(json.dumps({"checkpoint": str(result.checkpoint), "steps": result.steps,
+                      "final_train_loss": result.final_train_loss, "final_val_loss": result.final_val_loss,
+                      "metrics": result.metrics, "seconds_per_step": round(result.seconds_per_step, 4)}, indent=2))
+    return 0
+
+
+def _with_overrides(train_config, args: argparse.Namespace):
+    import dataclasses
+
+    changes = {"show_progress": not args.no_progress}
+    if args.steps is not None:
+        changes["steps"] = args.steps
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    return dataclasses.replace(train_config, **changes)
+
+
+def run_parser(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from garverse.core.compute import configure_threads
+    from garverse.train.parser import PARSER_PRESETS, train_parser
+
+    config = PARSER_PRESETS[args.preset]
+    config = dataclasses.replace(config, train=_with_overrides(config.train, args))
+    configure_threads(config.train.compute.num_threads)
+    result = train_parser(args.data, args.out, config, command=_command(args), resume=args.resume,
+                          synthetic=args.synthetic)
     print(json.dumps({"checkpoint": str(result.checkpoint), "steps": result.steps,
                       "final_train_loss": result.final_train_loss, "final_val_loss": result.final_val_loss,
                       "metrics": result.metrics, "seconds_per_step": round(result.seconds_per_step, 4)}, indent=2))

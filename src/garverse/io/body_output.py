@@ -47,6 +47,17 @@ class GarmentMaskImages:
 
 
 @dataclass(frozen=True, eq=False)
+class FoundGarment:
+    """One garment the parser found: category, confidence and its masks, (H, W) bool each in
+    *original* photo pixels (``masks/<category>_visible.png`` / ``_amodal.png``)."""
+
+    category: str
+    confidence: float
+    visible: np.ndarray
+    amodal: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
 class BodyOutput:
     """What ``garverse body`` found in one photo.
 
@@ -57,7 +68,7 @@ class BodyOutput:
             ``camera.project(body.vertices)`` lands on the person in the original photo).
         person_mask: (H, W) bool, the fitted person, original pixels.
         garment_labels: (H, W) uint8 visible garment labels (:data:`GARMENT_LABELS`), original pixels.
-        garment_masks: the six visible / amodal garment masks, original pixels.
+        garment_masks: the six visible / amodal garment masks by region, original pixels.
         overlay: (h, w, 3) uint8 diagnostic picture in *processed* pixels (a downscaled copy when the
             photo's longer side exceeded ``BodyStageConfig.max_side_px``).
         report: the JSON report (people found, unseen keypoints and garments, energies, timings);
@@ -72,6 +83,12 @@ class BodyOutput:
     garment_masks: GarmentMaskImages
     overlay: np.ndarray
     report: Mapping
+    garments: tuple[FoundGarment, ...] = ()
+    """The parser's garments (inner first), listed in ``report["garments"]``; empty on the GrabCut path."""
+    parser_labels: np.ndarray | None = None
+    """(H, W) uint8 the parser's label map, original pixels (values: ``report["parser"]["classes"]``)."""
+    parser_colour: np.ndarray | None = None
+    """(H', W, 3) uint8 the label map in colour with its legend (``masks/parser.png``; not read back)."""
 
     @property
     def size(self) -> tuple[int, int]:
@@ -92,7 +109,20 @@ def write_body_output(directory: str | os.PathLike, output: BodyOutput) -> dict[
     for name, m in output.garment_masks.as_dict().items():
         write_png(d / f.mask(name), m.astype(np.uint8) * 255)
     write_png(d / f.overlay, output.overlay)
-    return {**f.as_dict(), **{name: f.mask(name) for name in GARMENT_MASK_NAMES}}
+    names = {**f.as_dict(), **{name: f.mask(name) for name in GARMENT_MASK_NAMES}}
+    for g in output.garments:
+        for kind in ("visible", "amodal"):
+            write_png(d / f.garment_mask(g.category, kind), getattr(g, kind).astype(np.uint8) * 255)
+            names[f"{g.category}_{kind}"] = f.garment_mask(g.category, kind)
+    if output.parser_labels is not None:
+        write_png(d / f.parser_labels, output.parser_labels.astype(np.uint8))
+        if output.parser_colour is not None:
+            write_png(d / f.parser_colour, output.parser_colour)
+        else:
+            names.pop("parser_colour")
+    else:
+        names.pop("parser_labels"), names.pop("parser_colour")
+    return names
 
 
 def write_body_report(directory: str | os.PathLike, report: Mapping) -> None:
@@ -116,6 +146,16 @@ def read_body_output(directory: str | os.PathLike) -> BodyOutput:
 
     masks = GarmentMaskImages(**{n: mask(f.mask(n)) >= MASK_PNG_ON for n in GARMENT_MASK_NAMES})
     report = read_json_file(d / f.report)
+    garments = []
+    for g in report.get("garments", []):
+        try:
+            cat, conf = str(g["category"]), float(g["confidence"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise RecordReadError(f"{d / f.report}: malformed garments entry {g!r}") from exc
+        garments.append(FoundGarment(cat, conf, mask(f.garment_mask(cat, "visible")) >= MASK_PNG_ON,
+                                     mask(f.garment_mask(cat, "amodal")) >= MASK_PNG_ON))
+    parser_labels = mask(f.parser_labels) if (d / f.parser_labels).is_file() else None
     return BodyOutput(body=read_mesh_file(d / f.body), params=params, camera=camera,
                       person_mask=mask(f.person_mask) >= MASK_PNG_ON, garment_labels=mask(f.garment_labels),
-                      garment_masks=masks, overlay=read_png_file(d / f.overlay, 3), report=report)
+                      garment_masks=masks, overlay=read_png_file(d / f.overlay, 3), report=report,
+                      garments=tuple(garments), parser_labels=parser_labels)

@@ -116,11 +116,26 @@ class BodyOutputFiles(_Files):
     report: str = "report.json"
     manifest: str = MANIFEST
 
+    parser_labels: str = "masks/parser_labels.png"
+    """The garment parser's label map (values index ``report.json`` ``parser.classes``); absent
+    on the GrabCut path."""
+    parser_colour: str = "masks/parser.png"
+    """The same label map in colour, with its legend (for people)."""
+
     def mask(self, name: str) -> str:
         """File of garment mask ``name`` (one of :data:`GARMENT_MASK_NAMES`)."""
         if name not in GARMENT_MASK_NAMES:
             raise ValueError(f"unknown garment mask {name!r} (expected one of {GARMENT_MASK_NAMES})")
         return f"{self.masks_dir}/{name}.png"
+
+    def garment_mask(self, category: str, kind: str) -> str:
+        """File of one found garment's mask: ``masks/<category>_<kind>.png``, kind "visible" or
+        "amodal" (the garments are listed in ``report.json`` ``garments``)."""
+        from garverse.core.categories import validate_category
+
+        if kind not in ("visible", "amodal"):
+            raise ValueError(f"unknown garment mask kind {kind!r} (expected 'visible' or 'amodal')")
+        return f"{self.masks_dir}/{validate_category(category)}_{kind}.png"
 
 
 @dataclass(frozen=True)

@@ -46,6 +46,12 @@ class BodyStageConfig:
     max_side_px: int = DEFAULT_MAX_SIDE_PX
     """Photos with a longer side are downscaled for processing; outputs map back to the original."""
     fit: FitConfig = field(default_factory=FitConfig)
+    garment_masks: Literal["parser", "grabcut"] = "parser"
+    """Where the garment masks and categories come from: the learned garment parser
+    (``vision.parsed_masks``, trained on real labelled photos) or GrabCut seeded from body regions
+    (``vision.masks``, categories by ``vision.categories``' rules), kept for comparison."""
+    parser_model: str | None = None
+    """A ``garverse train parser`` checkpoint; None: the shipped parser."""
     landmark_offsets: Literal["none", "calibrated"] = "none"
     """"none": take MediaPipe's landmarks for anny's COCO keypoints; "calibrated": fit them where
     they sit on anny on synthetic renders (the shipped offsets of
@@ -159,12 +165,42 @@ def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageCo
     if garment_mask_path is not None:
         labels = read_mask(garment_mask_path, image.original_size)
         masks = masks_from_labels(resize_mask(labels, image.size))
+    elif config.garment_masks == "parser":
+        masks = parser_masks(image.rgb, person_mask, obs.landmark_box, uv, vis, torso_m, legs_m,
+                             config.parser_model)
     else:
         masks = garment_masks(image.rgb, person_mask, uv, vis, torso_m, legs_m)
     timings["garment_masks"] = time.perf_counter() - t
     return BodyStageResult(image, fit, person_mask, masks, uv, vis, len(people),
                            [list(map(float, p.landmark_box)) for p in people], timings,
                            obs.left_right_corrected)
+
+
+def person_box(person_mask: np.ndarray, landmark_box) -> tuple[float, float, float, float]:
+    """The box of a person: their landmarks' box and their mask's box together."""
+    x0, y0, x1, y1 = map(float, landmark_box)
+    ys, xs = np.nonzero(person_mask)
+    if len(ys):
+        x0, y0 = min(x0, xs.min()), min(y0, ys.min())
+        x1, y1 = max(x1, xs.max() + 1.0), max(y1, ys.max() + 1.0)
+    return x0, y0, x1, y1
+
+
+def parser_masks(rgb: np.ndarray, person_mask: np.ndarray, landmark_box, keypoints_uv: np.ndarray,
+                 visibility: np.ndarray, torso_mask_body: np.ndarray, legs_mask_body: np.ndarray,
+                 parser_model: str | None = None) -> GarmentMasks:
+    """The garment parser's masks of one person (``vision.parsed_masks``)."""
+    from garverse.body.keypoints import K
+    from garverse.core.visibility import LANDMARK_USABLE
+    from garverse.vision.masks import lower_body_region
+    from garverse.vision.parsed_masks import masks_from_parsed, parse_person
+    from garverse.vision.parser import load_parser
+
+    lower_body, waist_row = lower_body_region(keypoints_uv, visibility, torso_mask_body, legs_mask_body)
+    parsed = parse_person(load_parser(parser_model), rgb, person_mask, person_box(person_mask, landmark_box),
+                          torso_mask_body, lower_body, waist_row)
+    hips_seen = min(visibility[K["left_hip"]], visibility[K["right_hip"]]) >= LANDMARK_USABLE
+    return masks_from_parsed(parsed, () if hips_seen else ("lower",))
 
 
 def resize_mask(m: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -197,9 +233,13 @@ def render_overlay(res: BodyStageResult, body_outline: np.ndarray) -> np.ndarray
         m = getattr(res.masks, f"{name}_amodal").astype(np.uint8)
         cs, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(img, cs, -1, colour, 1, lineType=cv2.LINE_AA)
-    parts = ("full",) if res.masks.layout == "full" else ("upper", "lower")
-    legend = [f"{n}: {'unseen' if n in res.masks.unseen else ('found' if getattr(res.masks, n + '_visible').any() else 'none')}"
-              for n in parts] + [f"layout {res.masks.layout}"]
+    if res.masks.source == "parser":
+        legend = [f"{g.category} ({g.confidence:.2f})" for g in res.masks.garments] + \
+            [f"{n}: unseen" for n in res.masks.unseen] + ["masks: parser"]
+    else:
+        parts = ("full",) if res.masks.layout == "full" else ("upper", "lower")
+        legend = [f"{n}: {'unseen' if n in res.masks.unseen else ('found' if getattr(res.masks, n + '_visible').any() else 'none')}"
+                  for n in parts] + [f"layout {res.masks.layout}"]
     if res.left_right_corrected:
         legend.append("back view: left/right relabelled")
     for i, line in enumerate(legend):
@@ -240,7 +280,9 @@ def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
     from garverse.body.anny_body import get_body
     from garverse.core.mesh import TriMesh
     from garverse.io.atomic import atomic_dir
-    from garverse.io.body_output import BodyOutput, GarmentMaskImages, write_body_output, write_body_report
+    from garverse.io.body_output import (BodyOutput, FoundGarment, GarmentMaskImages, write_body_output,
+                                         write_body_report)
+    from garverse.vision.parsed_masks import labels_colour_image
     from garverse.io.layout import BODY_OUTPUT_FILES
     from garverse.io.manifest import write_manifest
 
@@ -261,6 +303,9 @@ def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
         "unseen_keypoints": res.fit.unseen_keypoints,
         "garment_layout": res.masks.layout, "garment_mask_source": res.masks.source,
         "unseen_garments": list(res.masks.unseen),
+        "garments": [{"category": g.category, "confidence": round(g.confidence, 4), "evidence": g.evidence,
+                      "files": {k: BODY_OUTPUT_FILES.garment_mask(g.category, k) for k in ("visible", "amodal")}}
+                     for g in res.masks.garments],
         "fit_energies": res.fit.losses,
         "keypoints_uv_fitted_original_px": img.processed_to_original_uv(res.fit.keypoints_uv).tolist(),
     }
@@ -272,7 +317,16 @@ def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
         garment_labels=img.mask_to_original(res.masks.label_image()),
         garment_masks=GarmentMaskImages(**{k: img.mask_to_original(m).astype(bool)
                                            for k, m in res.masks.as_dict().items()}),
-        overlay=overlay, report=report)
+        overlay=overlay, report=report,
+        garments=tuple(FoundGarment(g.category, g.confidence, img.mask_to_original(g.visible).astype(bool),
+                                    img.mask_to_original(g.amodal).astype(bool)) for g in res.masks.garments),
+        parser_labels=None if res.masks.parser_labels is None else img.mask_to_original(res.masks.parser_labels),
+        parser_colour=None if res.masks.parser_labels is None else labels_colour_image(res.masks.parser_labels))
+    if res.masks.parser_labels is not None:
+        from garverse.vision.parser import PARSER_CLASSES
+
+        report["parser"] = {"classes": list(PARSER_CLASSES),
+                            "model": str(config.parser_model) if config.parser_model else "shipped"}
     with atomic_dir(out_dir) as tmp:
         write_body_output(tmp, output)
         res.timings_s["write"] = time.perf_counter() - t

@@ -40,16 +40,19 @@ from garverse.recon.body_stage import (BodyStageConfig, BodyStageResult, camera_
                                        resize_mask)
 from garverse.recon.silhouette_fit import SilhouetteFitConfig
 from garverse.vision.categories import GarmentGuess, guess_categories
+from garverse.vision.parsed_masks import LAYER_ORDER
 
 logger = logging.getLogger(__name__)
 
 #: The silhouette fit of ``garverse reconstruct``: fewer iterations on a coarser raster than the
 #: fit's defaults (100 at <= 192 px, ~7 s a garment on one thread), to keep a photo within seconds.
 RECONSTRUCT_FIT = SilhouetteFitConfig(iterations=40, max_side_px=128)
-#: Layering order: garments of a lower rank are put on first (worn under the others).
-LAYER_RANK = {"lower": 0, "upper": 1, "full": 2}
-#: Colours (sRGB) of the garments in the overlay and the views, by region.
-REGION_COLOURS = {"upper": (0.86, 0.24, 0.55), "lower": (0.2, 0.6, 0.95), "full": (0.55, 0.85, 0.2)}
+#: Layering order: garments of a lower rank are put on first (worn under the others): trousers,
+#: a skirt, a dress, a top, a coat (``vision.parsed_masks.LAYER_ORDER``).
+LAYER_RANK = {c: i for i, c in enumerate(LAYER_ORDER)}
+#: Colours (sRGB) of the garments in the overlay and the views, by category.
+CATEGORY_COLOURS = {"top": (0.86, 0.24, 0.55), "coat": (0.95, 0.62, 0.15), "pant": (0.2, 0.6, 0.95),
+                    "skirt": (0.2, 0.8, 0.8), "dress": (0.55, 0.85, 0.2)}
 BODY_COLOUR = (0.8, 0.7, 0.6)
 
 
@@ -120,16 +123,18 @@ class PersonReconstruction:
 
 
 def _guesses(res: BodyStageResult, categories: tuple[str, ...] | None) -> list[GarmentGuess]:
+    if not categories and res.masks.garments:  # the garment parser's classifier
+        return [GarmentGuess(g.category, category_spec(g.category).region, g.confidence, g.evidence, "parser")
+                for g in res.masks.garments]
     if not categories:
         return guess_categories(res.masks, res.keypoints_uv_observed, res.visibility)
     out = []
     for c in categories:
         spec = category_spec(c)
         out.append(GarmentGuess(spec.name, spec.region, 1.0, {}, "user"))
-    regions = [g.region for g in out]
-    if len(set(regions)) != len(regions) or ("full" in regions and len(regions) > 1):
-        raise ValueError(f"--category {' '.join(categories)}: give one full-length garment (dress, coat) "
-                         "or at most one upper (top) and one lower (pant, skirt) garment")
+    names = [g.category for g in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--category {' '.join(categories)}: give each category at most once")
     return out
 
 
@@ -157,7 +162,7 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
     mean = mean_body_context()
     timings["body_model"] = time.perf_counter() - t
 
-    guesses = sorted(_guesses(res, categories), key=lambda g: LAYER_RANK[g.region])
+    guesses = sorted(_guesses(res, categories), key=lambda g: LAYER_RANK[g.category])
     estimator = load_estimator(config.coarse_model) if config.coarse_model else None
     garments: list[ReconstructedGarment] = []
     posed_so_far: list[TriMesh] = []
@@ -183,8 +188,8 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
             t_fit = time.perf_counter()
             try:
                 fitted = fit_garment_silhouette(g_tpose, coefficients, pca, tr, ctx, mean, bone_t, faces,
-                                                res.fit.camera, getattr(res.masks, f"{g.region}_visible"),
-                                                getattr(res.masks, f"{g.region}_amodal"), config.silhouette_fit)
+                                                res.fit.camera, *res.masks.for_category(g.category, g.region),
+                                                config.silhouette_fit)
             except ValueError as exc:  # e.g. an empty visible mask: nothing to fit to
                 skipped = str(exc)
             else:
@@ -292,11 +297,10 @@ def silhouette_report(rec: PersonReconstruction) -> tuple[list[dict], np.ndarray
     labels = render_labels(rec, rec.body.fit.camera)
     out = []
     for k, g in enumerate(rec.garments):
-        region = g.guess.region
         vis = labels == k + 2
         amodal = render_labels(rec, rec.body.fit.camera, alone=k) > 0
-        out.append({"visible": float(mask_iou(vis, getattr(rec.body.masks, f"{region}_visible"))),
-                    "amodal": float(mask_iou(amodal, getattr(rec.body.masks, f"{region}_amodal")))})
+        mask_vis, mask_amodal = rec.body.masks.for_category(g.guess.category, g.guess.region)
+        out.append({"visible": float(mask_iou(vis, mask_vis)), "amodal": float(mask_iou(amodal, mask_amodal))})
     return out, labels
 
 
@@ -309,12 +313,12 @@ def overlay_image(rec: PersonReconstruction, labels: np.ndarray) -> np.ndarray:
     img = 0.5 * rgb + 0.5 * rgb.mean(axis=2, keepdims=True)
     for k, g in enumerate(rec.garments):
         m = labels == k + 2
-        colour = 255.0 * np.asarray(REGION_COLOURS[g.guess.region])
+        colour = 255.0 * np.asarray(CATEGORY_COLOURS[g.guess.category])
         img[m] = 0.45 * img[m] + 0.55 * colour
     img = np.ascontiguousarray(img.astype(np.uint8))
     for k, g in enumerate(rec.garments):
         cs, _ = cv2.findContours((labels == k + 2).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        colour = tuple(int(255 * c) for c in REGION_COLOURS[g.guess.region])
+        colour = tuple(int(255 * c) for c in CATEGORY_COLOURS[g.guess.category])
         cv2.drawContours(img, cs, -1, colour, 2, lineType=cv2.LINE_AA)
         line = f"{g.guess.category} ({g.guess.source}, {g.guess.confidence:.2f})"
         cv2.putText(img, line, (6, 16 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
@@ -327,7 +331,7 @@ def views_image(rec: PersonReconstruction, size: int) -> np.ndarray:
     from garverse.render.preview import contact_sheet, render_mesh_thumbnail
 
     meshes = [(TriMesh(rec.body_vertices_posed, get_body().faces), BODY_COLOUR)]
-    meshes += [(TriMesh(g.vertices_posed, g.faces), REGION_COLOURS[g.guess.region]) for g in rec.garments]
+    meshes += [(TriMesh(g.vertices_posed, g.faces), CATEGORY_COLOURS[g.guess.category]) for g in rec.garments]
     tiles = [render_mesh_thumbnail(meshes, view=v, size=size) for v in ("front", "left", "back")]
     return contact_sheet(tiles, ["front", "side (left)", "back"], cols=3)
 
@@ -378,7 +382,7 @@ def write_person(rec: PersonReconstruction, out_dir: str | os.PathLike, config: 
             write_mesh(tmp / F.garment(c, "obj"), mesh)
             write_skinned_glb(tmp / F.garment(c, "glb"), g.vertices_rest, g.faces, g.skin_weights, body.bone_labels,
                               body.bone_parents, rec.rest_bone_frames, rec.bone_transforms, c,
-                              (*REGION_COLOURS[g.guess.region], 1.0))
+                              (*CATEGORY_COLOURS[g.guess.category], 1.0))
             vis = resize_mask(labels == k + 2, img.original_size)
             write_png(tmp / F.garment(c, "silhouette"), vis.astype(np.uint8) * 255)
             tmpl = get_template(c)

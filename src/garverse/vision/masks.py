@@ -62,14 +62,33 @@ class GarmentMasks(GarmentMaskImages):
     found; ``layout`` is "upper+lower" or "full"."""
 
     layout: str
-    source: str  # "auto" or "user"
+    source: str  # "auto" (GrabCut), "parser" or "user"
     unseen: tuple[str, ...] = ()
     """Garments ("upper", "lower") whose body region is not in view (e.g. "lower" on a waist-up
     photo): their masks are empty because they are unseen, not because they are absent."""
+    garments: tuple = ()
+    """The parser's garments (``vision.parsed_masks.ParsedGarment``: category, confidence, visible
+    and amodal masks), inner first; empty for the GrabCut and user paths (their garments are the
+    regions, categorised by ``vision.categories.guess_categories``)."""
+    parser_labels: np.ndarray | None = None
+    """(H, W) uint8 the parser's label map (indices into ``vision.parser.PARSER_CLASSES``), or None."""
+
+    def for_category(self, category: str, region: str) -> tuple[np.ndarray, np.ndarray]:
+        """(visible, amodal) masks of a garment: the parser's garment of that category when there
+        is one, else the region's masks."""
+        for g in self.garments:
+            if g.category == category:
+                return g.visible, g.amodal
+        return getattr(self, f"{region}_visible"), getattr(self, f"{region}_amodal")
 
     def label_image(self) -> np.ndarray:
         """(H, W) uint8 visible labels (:data:`LABELS`)."""
         out = np.zeros(self.upper_visible.shape, np.uint8)
+        if self.source == "parser":  # regions painted inner to outer
+            out[self.lower_visible] = LABELS["lower"]
+            out[self.upper_visible] = LABELS["upper"]
+            out[self.full_visible & ~self.upper_visible] = LABELS["full"]
+            return out
         if self.layout == "full":
             out[self.full_visible] = LABELS["full"]
         else:
@@ -224,22 +243,30 @@ def garment_masks(rgb: np.ndarray, person_mask: np.ndarray, keypoints_uv: np.nda
         band[r0:r.max() + 1] = True
         return vis_mask | (body_part & band)
 
-    # A lower garment reaches the waist even where the top hides it: from WAISTBAND_ABOVE_HIPS of
-    # the torso above the hips down, the body's pelvis counts with its legs.
-    lower_body, waist_row = legs_mask_body, None
-    if legs_mask_body is not None and torso_mask_body is not None and _seen(
-            vis, "left_hip", "right_hip", "left_shoulder", "right_shoulder"):
-        kp_full = np.asarray(keypoints_uv, np.float64)
-        hip_y = 0.5 * (kp_full[K["left_hip"], 1] + kp_full[K["right_hip"], 1])
-        sh_y = 0.5 * (kp_full[K["left_shoulder"], 1] + kp_full[K["right_shoulder"], 1])
-        waist_row = int(np.clip(hip_y - WAISTBAND_ABOVE_HIPS * (hip_y - sh_y), 0, h - 1))
-        lower_body = legs_mask_body | (torso_mask_body & (np.arange(h)[:, None] >= waist_row))
+    lower_body, waist_row = lower_body_region(keypoints_uv, vis, torso_mask_body, legs_mask_body)
     upper_a, lower_a = amodal(upper, torso_mask_body), amodal(lower, lower_body, waist_row)
     unseen = tuple(k for k in ("upper", "lower") if not cores[k].any())
     if layout == "full":
         full, full_a = upper | lower, upper_a | lower_a
         return GarmentMasks(empty, empty, empty, empty, full, full_a, layout, "auto", unseen)
     return GarmentMasks(upper, upper_a, lower, lower_a, empty, empty, layout, "auto", unseen)
+
+
+def lower_body_region(keypoints_uv: np.ndarray, visibility: np.ndarray, torso_mask_body: np.ndarray | None,
+                      legs_mask_body: np.ndarray | None) -> tuple[np.ndarray | None, int | None]:
+    """(body pixels a lower garment may cover, the row its waistband reaches). A lower garment
+    reaches the waist even where the top hides it: from WAISTBAND_ABOVE_HIPS of the torso above
+    the hips down, the body's pelvis counts with its legs. (legs, None) when hips or shoulders are
+    not seen or the body masks are missing."""
+    if legs_mask_body is None or torso_mask_body is None or not _seen(
+            visibility, "left_hip", "right_hip", "left_shoulder", "right_shoulder"):
+        return legs_mask_body, None
+    h = legs_mask_body.shape[0]
+    kp = np.asarray(keypoints_uv, np.float64)
+    hip_y = 0.5 * (kp[K["left_hip"], 1] + kp[K["right_hip"], 1])
+    sh_y = 0.5 * (kp[K["left_shoulder"], 1] + kp[K["right_shoulder"], 1])
+    waist_row = int(np.clip(hip_y - WAISTBAND_ABOVE_HIPS * (hip_y - sh_y), 0, h - 1))
+    return legs_mask_body | (torso_mask_body & (np.arange(h)[:, None] >= waist_row)), waist_row
 
 
 def masks_from_labels(labels: np.ndarray) -> GarmentMasks:

@@ -1,0 +1,233 @@
+"""Garment masks and categories of one person from the learned garment parser (``vision.parser``):
+the default of ``garverse body`` (``BodyStageConfig.garment_masks = "parser"``; the GrabCut path of
+``vision.masks`` stays available as ``"grabcut"``).
+
+1. **Parse**: the person's box (landmarks and person mask) is framed as in training
+   (``person_frame``), parsed with the mirrored crop averaged in, and the class probabilities are
+   mapped back to the photo.
+2. **Refine at full resolution**: each class probability is guided-filtered with the photo as the
+   guide (He, Sun & Tang, ECCV 2010 / TPAMI 2013; OpenCV contrib's ``ximgproc.guidedFilter``), so
+   the mask edges follow the photo's edges rather than the network's stride-4 grid, then the
+   label map is the per-pixel argmax.
+3. **This person only**: the person's pixels are the connected components of non-background labels
+   that overlap the person's MediaPipe mask (another person touching the crop is dropped).
+4. **Garments = the category classifier**: each garment class with at least
+   :data:`PRESENCE_MIN_FRACTION` of the person's pixels is a garment of that category, its
+   confidence the mean probability of its class over its pixels. Two confusions the parser makes
+   on one garment are merged: the smaller of skirt / pant when under :data:`MERGE_BELOW` of the
+   larger (a skirt's shadowed folds read as trousers and back), and a "skirt" under a dress (a
+   dress's lower half) when smaller than the dress.
+5. **Amodal masks**: body-guided as in ``vision.masks``: the fitted body's torso (tops, coats), legs
+   and pelvis (trousers, skirts) or both (dresses) inside the garment's rows are added to what is
+   seen (arms, bags and other garments hide them).
+
+Masks are (H, W) bool in the processed image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from garverse.core.categories import Category, category_spec
+from garverse.vision.parser import CLASS_COLOURS, GARMENT_CLASSES, PARSER_CLASSES, LoadedParser, parse_frame, person_frame, \
+    probabilities_to_image
+
+#: A garment class covering less of the person's pixels than this is not a garment (stray pixels).
+PRESENCE_MIN_FRACTION = 0.02
+#: Of two lower garments (skirt / pant) the smaller is merged into the larger below this area ratio.
+MERGE_BELOW = 0.35
+#: Guided filter radius (fraction of the person's box height) and regulariser (guide in 0..1).
+GUIDED_RADIUS_FRACTION = 0.006
+GUIDED_EPS = 1e-3
+#: Components of a garment class smaller than this fraction of its largest one are dropped.
+COMPONENT_MIN_FRACTION = 0.05
+#: A non-background component belongs to the person when this fraction of it lies in their mask.
+PERSON_OVERLAP_MIN = 0.3
+#: Layering order of categories (inner first), shared with reconstruction.
+LAYER_ORDER: tuple[Category, ...] = ("pant", "skirt", "dress", "top", "coat")
+
+
+@dataclass(frozen=True, eq=False)
+class ParsedGarment:
+    """One garment found by the parser.
+
+    Attributes:
+        category: its category (the parser's class).
+        confidence: mean probability of its class over its visible pixels, in [0, 1].
+        visible: (H, W) bool, the pixels where it is seen.
+        amodal: (H, W) bool, visible plus the parts hidden by arms, bags or other garments.
+        evidence: area fraction of the person, merged classes.
+    """
+
+    category: Category
+    confidence: float
+    visible: np.ndarray
+    amodal: np.ndarray
+    evidence: dict
+
+
+@dataclass(frozen=True, eq=False)
+class ParsedPerson:
+    """The parser's reading of one person: the label map (indices into ``PARSER_CLASSES``, this
+    person's pixels only; 0 elsewhere), the person's pixels, and the garments (layering order)."""
+
+    labels: np.ndarray
+    person: np.ndarray
+    garments: tuple[ParsedGarment, ...]
+
+
+def _guided(prob: np.ndarray, rgb: np.ndarray, radius: int) -> np.ndarray:
+    import cv2
+
+    guide = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+    out = np.empty_like(prob)
+    for k in range(prob.shape[0]):
+        out[k] = cv2.ximgproc.guidedFilter(guide, prob[k], radius, GUIDED_EPS)
+    return out
+
+
+def _components_overlapping(mask: np.ndarray, ref: np.ndarray, min_overlap: float) -> np.ndarray:
+    from scipy.ndimage import label
+
+    lab, n = label(mask)
+    if n == 0:
+        return mask
+    size = np.bincount(lab.ravel(), minlength=n + 1)
+    inside = np.bincount(lab[ref].ravel(), minlength=n + 1)
+    keep = (inside >= min_overlap * np.maximum(size, 1)) & (np.arange(n + 1) > 0)
+    if not keep.any():  # the person mask missed them all: keep the component it overlaps most
+        keep[int(np.argmax(inside[1:])) + 1] = inside[1:].max() > 0
+    return keep[lab]
+
+
+def _drop_small_components(mask: np.ndarray) -> np.ndarray:
+    from scipy.ndimage import label
+
+    lab, n = label(mask)
+    if n <= 1:
+        return mask
+    size = np.bincount(lab.ravel(), minlength=n + 1)
+    size[0] = 0
+    return (size >= COMPONENT_MIN_FRACTION * size.max())[lab] & mask
+
+
+def amodal_mask(category: str, visible: np.ndarray, torso: np.ndarray | None, lower_body: np.ndarray | None,
+                waist_row: int | None = None) -> np.ndarray:
+    """``visible`` plus the body part the garment covers (torso: top, coat; legs and pelvis: pant,
+    skirt; both: dress) inside its rows (a lower garment's from ``waist_row`` when given)."""
+    parts = {"top": (torso,), "coat": (torso,), "pant": (lower_body,), "skirt": (lower_body,),
+             "dress": (torso, lower_body)}[category]
+    if not visible.any() or any(p is None for p in parts):
+        return visible.copy()
+    rows = np.nonzero(visible.any(axis=1))[0]
+    r0 = rows.min() if waist_row is None or category not in ("pant", "skirt") else min(rows.min(), waist_row)
+    band = np.zeros_like(visible)
+    band[r0:rows.max() + 1] = True
+    out = visible.copy()
+    for p in parts:
+        out |= p & band
+    return out
+
+
+def parse_person(parser: LoadedParser, rgb: np.ndarray, person_mask: np.ndarray, box,
+                 torso_mask_body: np.ndarray | None = None, lower_body_mask: np.ndarray | None = None,
+                 waist_row: int | None = None) -> ParsedPerson:
+    """The parser's garments of one person (module docstring).
+
+    Args:
+        rgb: (H, W, 3) uint8 processed photo. person_mask: (H, W) bool, the person's MediaPipe mask.
+        box: (x0, y0, x1, y1) the person's box (e.g. landmarks and mask together), pixels.
+        torso_mask_body, lower_body_mask: (H, W) bool projections of the fitted body's torso and
+            legs + pelvis (amodal masks); None: amodal = visible. waist_row: where a lower
+            garment's hidden waistband reaches.
+    """
+    h, w = person_mask.shape
+    cfg = parser.config
+    frame = person_frame(box, cfg.input_height / cfg.input_width)
+    prob = probabilities_to_image(parse_frame(parser, rgb, frame), frame, (w, h))
+    radius = max(2, int(round(GUIDED_RADIUS_FRACTION * (box[3] - box[1]))))
+    return read_garments(_guided(prob, rgb, radius), person_mask, torso_mask_body, lower_body_mask, waist_row)
+
+
+def read_garments(prob: np.ndarray, person_mask: np.ndarray, torso_mask_body: np.ndarray | None = None,
+                  lower_body_mask: np.ndarray | None = None, waist_row: int | None = None) -> ParsedPerson:
+    """Steps 3-5 of the module docstring on (C, H, W) class probabilities in photo pixels."""
+    labels = prob.argmax(0).astype(np.uint8)
+    person = _components_overlapping(labels != 0, person_mask.astype(bool), PERSON_OVERLAP_MIN)
+    labels[~person] = 0
+    n_person = max(int(person.sum()), 1)
+    idx = {c: PARSER_CLASSES.index(c) for c in GARMENT_CLASSES}
+    masks = {c: _drop_small_components(labels == idx[c]) for c in GARMENT_CLASSES}
+    merged: dict[str, list[str]] = {c: [] for c in GARMENT_CLASSES}
+
+    def merge(small: str, big: str) -> None:
+        masks[big] |= masks[small]
+        labels[masks[small]] = idx[big]
+        masks[small] = np.zeros_like(masks[small])
+        merged[big].append(small)
+
+    area = {c: int(m.sum()) for c, m in masks.items()}
+    if area["skirt"] and area["pant"]:
+        small, big = sorted(("skirt", "pant"), key=area.get)
+        if area[small] < MERGE_BELOW * area[big]:
+            merge(small, big)
+    if area["dress"] and masks["skirt"].any() and area["skirt"] < area["dress"]:
+        merge("skirt", "dress")
+    garments = []
+    for c in LAYER_ORDER:
+        m = masks[c]
+        frac = float(m.sum()) / n_person
+        if frac < PRESENCE_MIN_FRACTION:
+            continue
+        conf = float(prob[idx[c]][m].mean())
+        garments.append(ParsedGarment(c, conf, m, amodal_mask(c, m, torso_mask_body, lower_body_mask, waist_row),
+                                      {"area_fraction": round(frac, 4), "merged": merged[c]}))
+    return ParsedPerson(labels, person, tuple(garments))
+
+
+def region_of(category: str) -> str:
+    """The garment mask region ("upper", "lower", "full") a category's masks are summarised in."""
+    return category_spec(category).region
+
+
+def masks_from_parsed(parsed: ParsedPerson, unseen: tuple[str, ...] = ()):
+    """``vision.masks.GarmentMasks`` of a parsed person: the six region masks summarise the
+    garments (upper: top; lower: pant, skirt; full: dress, coat), ``garments`` holds each one;
+    ``layout`` lists the categories, inner first ("pant+top+coat")."""
+    from garverse.vision.masks import GarmentMasks
+
+    shape = parsed.labels.shape
+    reg = {f"{r}_{k}": np.zeros(shape, bool) for r in ("upper", "lower", "full") for k in ("visible", "amodal")}
+    for g in parsed.garments:
+        r = region_of(g.category)
+        reg[f"{r}_visible"] |= g.visible
+        reg[f"{r}_amodal"] |= g.amodal
+    layout = "+".join(g.category for g in parsed.garments) or "none"
+    return GarmentMasks(**reg, layout=layout, source="parser", unseen=unseen, garments=parsed.garments,
+                        parser_labels=parsed.labels)
+
+
+def labels_colour_image(labels: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8: a parser label map in ``vision.parser.CLASS_COLOURS`` with a legend strip
+    of the classes along the bottom."""
+    import cv2
+
+    lut = np.array([CLASS_COLOURS[c] for c in PARSER_CLASSES], np.uint8)
+    img = lut[np.clip(labels, 0, len(PARSER_CLASSES) - 1)]
+    h, w = labels.shape
+    scale = max(0.35, w / 900)
+    rows = 2
+    strip = np.full((int(rows * 22 * scale / 0.45), w, 3), 255, np.uint8)
+    per_row = (len(PARSER_CLASSES) + rows - 1) // rows
+    cell = w // per_row
+    for i, c in enumerate(PARSER_CLASSES):
+        r, k = divmod(i, per_row)
+        y = int((r + 0.5) * strip.shape[0] / rows)
+        x = k * cell + 4
+        sq = max(6, int(12 * scale / 0.45))
+        cv2.rectangle(strip, (x, y - sq // 2), (x + sq, y + sq // 2), tuple(int(v) for v in lut[i]), -1)
+        cv2.rectangle(strip, (x, y - sq // 2), (x + sq, y + sq // 2), (0, 0, 0), 1)
+        cv2.putText(strip, c, (x + sq + 3, y + sq // 3), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([img, strip], 0)

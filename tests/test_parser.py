@@ -1,0 +1,310 @@
+"""The garment parser (issue 11): network, framing, training data and loss, reading garments from
+probabilities, the trainer's smoke preset, the shipped weights."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from garverse.vision.parser import (GARMENT_CLASSES, IGNORE_LABEL, PARSER_CLASSES, GarmentParser, ParserConfig,
+                                    crop_affine, person_frame, probabilities_to_image)
+
+SMALL = ParserConfig(64, 64, widths=(8, 8, 8, 8, 8), blocks=(1, 1, 1, 1), expansion=2, decoder_width=8)
+C = {c: i for i, c in enumerate(PARSER_CLASSES)}
+
+
+def test_network_shapes_and_seeded_init():
+    torch.manual_seed(0)
+    a = GarmentParser(SMALL)
+    torch.manual_seed(0)
+    b = GarmentParser(SMALL)
+    x = torch.randn(2, 3, 64, 96)  # any multiple of 32
+    a.eval(), b.eval()
+    with torch.no_grad():
+        ya, yb = a(x), b(x)
+    assert ya.shape == (2, len(PARSER_CLASSES), 64, 96)
+    assert torch.allclose(ya, yb)
+    with pytest.raises(ValueError, match="multiples of 32"):
+        ParserConfig(100, 64)
+    with pytest.raises(ValueError, match="one entry more"):
+        ParserConfig(widths=(8, 8), blocks=(1, 1))
+
+
+def test_person_frame_hand_computed():
+    # box 100 x 200 px; margin 0.06 x 200 = 12 px each side -> 124 x 224; aspect 10:7 -> width 156.8
+    x0, y0, x1, y1 = person_frame((10, 20, 110, 220), 320 / 224)
+    assert (y0, y1) == pytest.approx((8.0, 232.0))
+    assert (x1 - x0) == pytest.approx(224 * 224 / 320) and (x0 + x1) / 2 == pytest.approx(60.0)
+    # a wide box is heightened instead
+    x0, y0, x1, y1 = person_frame((0, 0, 400, 100), 2.0, margin=0.0)
+    assert (x0, x1) == pytest.approx((0, 400)) and (y1 - y0) == pytest.approx(800)
+
+
+def test_crop_affine_maps_frame_edges_to_crop_edges():
+    """The matrix maps OpenCV pixel indices (centres at integers); the frame is in continuous
+    pixels (docs/conventions.md: pixel i spans [i, i + 1)), so its corner (10, 20) is index
+    (9.5, 19.5), which must land on the crop's corner, index (-0.5, -0.5)."""
+    a = crop_affine((10.0, 20.0, 50.0, 100.0), (160, 80))
+    edge = lambda u, v: a @ np.array([u, v, 1.0])  # noqa: E731
+    assert edge(9.5, 19.5) == pytest.approx([-0.5, -0.5])
+    assert edge(49.5, 99.5) == pytest.approx([79.5, 159.5])
+
+
+def test_probabilities_back_to_the_image():
+    """A crop's one-hot probabilities land back where the crop came from; outside the frame the
+    background is certain."""
+    import cv2
+
+    h, w = 120, 90
+    frame = (20.0, 10.0, 70.0, 110.0)
+    truth = np.zeros((h, w), np.uint8)
+    truth[40:80, 35:55] = C["top"]
+    crop = cv2.warpAffine(truth, crop_affine(frame, (64, 32)), (32, 64), flags=cv2.INTER_NEAREST)
+    prob = np.stack([(crop == k).astype(np.float32) for k in range(len(PARSER_CLASSES))])
+    back = probabilities_to_image(prob, frame, (w, h))
+    assert back.shape == (len(PARSER_CLASSES), h, w)
+    lab = back.argmax(0)
+    assert (lab[45:75, 38:52] == C["top"]).all()
+    assert (lab[:, :15] == 0).all() and (back[0, :, :15] == 1).all()
+    inside = np.zeros((h, w), bool)
+    inside[12:108, 22:68] = True
+    assert back[:, inside].sum(0) == pytest.approx(np.ones(inside.sum()), abs=1e-5)
+
+
+def _fake_ccp(root, n_train=4, n_val=2, size=(48, 32)):
+    """A tiny CCP-like directory: label ids of the real dataset's convention on random photos."""
+    from PIL import Image
+
+    names = {0: "null", 2: "bag", 5: "blouse", 6: "bodysuit", 13: "coat", 14: "dress", 19: "hair", 25: "jeans",
+             39: "shoes", 41: "skin", 42: "skirt"}
+    meta = {str(k): v for k, v in names.items()}
+    meta["garverse_categories"] = {"top": [5], "coat": [13], "pant": [25], "skirt": [42], "dress": [14],
+                                   "unclear": [6], "non_garment": [2, 19, 39, 41], "background": [0]}
+    (root / "images").mkdir(parents=True)
+    (root / "labels").mkdir()
+    rng = np.random.default_rng(0)
+    ids = [f"{i:04d}" for i in range(1, n_train + n_val + 1)]
+    h, w = size
+    for pid in ids:
+        lab = np.zeros((h, w), np.uint8)
+        lab[4:8, 12:20] = 19
+        lab[8:24, 8:24] = 5
+        lab[24:42, 10:22] = 25
+        lab[42:46, 10:22] = 39
+        lab[30:34, 2:6] = 6
+        Image.fromarray(lab).save(root / "labels" / f"{pid}.png")
+        Image.fromarray(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)).save(root / "images" / f"{pid}.jpg")
+    (root / "labels.json").write_text(json.dumps(meta))
+    (root / "split.json").write_text(json.dumps({"train": ids[:n_train], "val": ids[n_train:]}))
+    return root
+
+
+def test_ccp_label_mapping(tmp_path):
+    from garverse.train.parser import ccp_class_lut, read_ccp
+
+    lut = ccp_class_lut(read_ccp(_fake_ccp(tmp_path / "ccp")))
+    expect = {0: "background", 2: "other", 5: "top", 13: "coat", 14: "dress", 19: "hair", 25: "pant",
+              39: "footwear", 41: "skin", 42: "skirt"}
+    for lid, cls in expect.items():
+        assert lut[lid] == C[cls], (lid, cls)
+    assert lut[6] == IGNORE_LABEL  # unclear
+
+
+def test_ccp_reader_names_bad_input(tmp_path):
+    from garverse.train.parser import CCPReadError, read_ccp
+
+    with pytest.raises(CCPReadError, match="not a CCP copy"):
+        read_ccp(tmp_path)
+
+
+def test_dataset_augmentation_is_seeded(tmp_path):
+    from garverse.train.parser import ParserAugment, ParserDataset, load_ccp_split, read_ccp
+
+    imgs, labs = load_ccp_split(read_ccp(_fake_ccp(tmp_path / "ccp")), "train")
+    ds = ParserDataset(imgs, labs, SMALL, ParserAugment(), seed=3)
+    a, b = ds[1], ds[1]
+    assert torch.equal(a["image"], b["image"]) and torch.equal(a["labels"], b["labels"])
+    ds.set_epoch(1)
+    assert not torch.equal(ds[1]["image"], a["image"])
+    assert a["image"].shape == (3, 64, 64) and a["labels"].dtype == torch.int64
+    assert set(np.unique(a["labels"].numpy())) <= set(range(len(PARSER_CLASSES))) | {IGNORE_LABEL}
+    # without augmentation the framed labels keep the person's classes, top above trousers
+    plain = ParserDataset(imgs, labs, SMALL, ParserAugment(enabled=False))[0]["labels"].numpy()
+    rows_top = np.nonzero((plain == C["top"]).any(1))[0]
+    rows_pant = np.nonzero((plain == C["pant"]).any(1))[0]
+    assert rows_top.max() < rows_pant.min() + 2
+
+
+def test_confusion_and_iou_hand_computed():
+    from garverse.train.parser import confusion, iou_from_confusion
+
+    target = np.array([[C["top"], C["top"], C["pant"], IGNORE_LABEL]])
+    pred = np.array([[C["top"], C["pant"], C["pant"], C["skirt"]]])
+    conf = confusion(pred, target)
+    assert conf.sum() == 3  # the ignored pixel is not counted
+    m = iou_from_confusion(conf)
+    assert m["iou_top"] == pytest.approx(1 / 2) and m["iou_pant"] == pytest.approx(1 / 2)
+    assert "iou_skirt" not in m and m["miou_garments"] == pytest.approx(0.5)
+    assert m["iou_garment_union"] == pytest.approx(1.0)  # every garment pixel is some garment
+
+
+def test_loss_is_small_for_right_logits_and_ignores_unclear():
+    from garverse.train.parser import parser_loss
+
+    target = torch.full((1, 32, 32), C["top"])
+    target[0, :, :16] = C["background"]
+    target[0, :4] = IGNORE_LABEL
+
+    class Fixed(torch.nn.Module):
+        def __init__(self, logits):
+            super().__init__()
+            self.logits = logits
+
+        def forward(self, x):
+            return self.logits
+
+    good = torch.nn.functional.one_hot(target.clamp_max(9), 10).permute(0, 3, 1, 2).float() * 30
+    bad = torch.roll(good, 1, dims=1)
+    w = torch.ones(10)
+    batch = {"image": torch.zeros(1, 3, 32, 32), "labels": target}
+    assert float(parser_loss(Fixed(good), batch, w, 0.5)) < 1e-3
+    assert float(parser_loss(Fixed(bad), batch, w, 0.5)) > 10
+    # what the logits say on ignored pixels does not matter
+    good2 = good.clone()
+    good2[:, :, :4] = bad[:, :, :4]
+    assert float(parser_loss(Fixed(good2), batch, w, 0.5)) == pytest.approx(float(parser_loss(Fixed(good), batch, w, 0.5)), abs=1e-5)
+
+
+def _probs(labels: np.ndarray, p: float = 0.9) -> np.ndarray:
+    k = len(PARSER_CLASSES)
+    prob = np.full((k, *labels.shape), (1 - p) / (k - 1), np.float32)
+    for c in range(k):
+        prob[c][labels == c] = p
+    return prob
+
+
+def test_read_garments_layers_merges_and_keeps_one_person():
+    from garverse.vision.parsed_masks import read_garments
+
+    lab = np.zeros((100, 80), np.uint8)
+    lab[10:45, 20:50] = C["top"]
+    lab[45:90, 22:48] = C["pant"]
+    lab[60:66, 30:34] = C["skirt"]        # a few "skirt" pixels inside the trousers: merged
+    lab[20:60, 60:75] = C["coat"]         # someone else's coat, outside this person's mask
+    lab[5:10, 28:40] = C["hair"]
+    person = np.zeros_like(lab, bool)
+    person[5:92, 15:55] = True
+    torso = np.zeros_like(person)
+    torso[12:50, 24:46] = True
+    res = read_garments(_probs(lab), person, torso_mask_body=torso)
+    assert [g.category for g in res.garments] == ["pant", "top"]  # inner first
+    pant, top = res.garments
+    assert pant.evidence["merged"] == ["skirt"] and pant.visible[62, 31]
+    assert top.confidence == pytest.approx(0.9)
+    assert not res.person[30, 65] and (res.labels[20:60, 60:75] == 0).all()
+    assert np.array_equal(top.amodal, top.visible | (torso & (np.arange(100)[:, None] < 45) & (np.arange(100)[:, None] >= 10)))
+    assert np.array_equal(pant.amodal, pant.visible)  # no lower-body mask given
+
+
+def test_read_garments_drops_stray_pixels():
+    from garverse.vision.parsed_masks import PRESENCE_MIN_FRACTION, read_garments
+
+    lab = np.zeros((100, 100), np.uint8)
+    lab[10:90, 30:70] = C["dress"]
+    lab[50:51, 30:34] = C["coat"]  # 4 px << PRESENCE_MIN_FRACTION of the person
+    res = read_garments(_probs(lab), lab > 0)
+    assert [g.category for g in res.garments] == ["dress"]
+    assert 4 < PRESENCE_MIN_FRACTION * (lab > 0).sum()
+
+
+def test_masks_from_parsed_regions_and_lookup():
+    from garverse.vision.parsed_masks import masks_from_parsed, read_garments
+
+    lab = np.zeros((60, 40), np.uint8)
+    lab[5:30, 10:30] = C["coat"]
+    lab[12:28, 17:23] = C["top"]
+    lab[30:55, 12:28] = C["skirt"]
+    m = masks_from_parsed(read_garments(_probs(lab), lab > 0))
+    assert m.layout == "skirt+top+coat" and m.source == "parser"
+    assert np.array_equal(m.full_visible, lab == C["coat"]) and np.array_equal(m.upper_visible, lab == C["top"])
+    assert np.array_equal(m.for_category("skirt", "lower")[0], lab == C["skirt"])
+    assert not m.for_category("dress", "full")[0][lab == C["skirt"]].any()
+    img = m.label_image()
+    assert img[20, 20] == 1 and img[40, 20] == 2 and img[6, 11] == 3
+
+
+def test_train_parser_smoke_cli(tmp_path):
+    """``garverse train parser --preset smoke`` trains, writes a checkpoint that loads without
+    pickle and parses a photo; a second run in the same directory is refused."""
+    from garverse.vision.parser import load_parser, parse_frame
+
+    data = _fake_ccp(tmp_path / "ccp", n_train=6, n_val=3)
+    cmd = [sys.executable, "-m", "garverse", "train", "parser", "--data", str(data), "--out", str(tmp_path / "run"),
+           "--preset", "smoke", "--no-progress"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["steps"] == 3 and np.isfinite(out["final_val_loss"])
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    assert manifest["data_counts"]["train_photos"] == 6
+    p = load_parser(tmp_path / "run" / "garment_parser.safetensors")
+    prob = parse_frame(p, np.zeros((48, 32, 3), np.uint8), (0, 0, 32, 48))
+    assert prob.shape == (len(PARSER_CLASSES), 64, 64) and prob.sum(0) == pytest.approx(np.ones((64, 64)), abs=1e-4)
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 2 and "not empty" in again.stderr
+
+
+def test_load_parser_names_bad_file(tmp_path):
+    from garverse.io.checkpoint import CheckpointError
+    from garverse.vision.parser import load_parser
+
+    with pytest.raises(CheckpointError, match="not found"):
+        load_parser(tmp_path / "nothing.safetensors")
+
+
+def test_garment_classes_are_categories():
+    from garverse.core.categories import CATEGORIES
+
+    assert set(GARMENT_CLASSES) == set(CATEGORIES)
+
+
+def test_shipped_parser_on_a_real_photo(tmp_path):
+    """ryota.png (a grey hoodie over black trousers, full body): the shipped parser, through
+    ``garverse body``, finds a top above a pair of trousers inside the person, and the output
+    directory reads back with the garments' masks and the label map."""
+    from conftest import real_photo
+
+    from garverse.io.body_output import read_body_output
+    from garverse.recon.body_stage import BodyStageConfig, run_body_stage
+
+    photo = real_photo("ryota.png")
+    report = run_body_stage(photo, tmp_path / "out", BodyStageConfig())
+    assert [g["category"] for g in report["garments"]] == ["pant", "top"]
+    assert all(g["confidence"] > 0.5 for g in report["garments"])
+    assert report["parser"]["classes"] == list(PARSER_CLASSES) and report["garment_mask_source"] == "parser"
+    out = read_body_output(tmp_path / "out")
+    pant, top = out.garments
+    rows = lambda m: np.nonzero(m.any(1))[0]  # noqa: E731
+    assert np.median(rows(top.visible)) < np.median(rows(pant.visible))
+    assert not (top.visible & pant.visible).any()
+    person = out.person_mask
+    for g in out.garments:
+        assert (g.visible & person).sum() > 0.9 * g.visible.sum()
+        assert (g.amodal | g.visible).sum() == g.amodal.sum()  # amodal contains visible
+    assert out.parser_labels.shape == person.shape
+    assert np.array_equal(out.parser_labels == C["top"], top.visible)
+
+
+def test_garverse_body_grabcut_flag_keeps_the_earlier_masks(tmp_path):
+    from conftest import real_photo
+
+    from garverse.recon.body_stage import BodyStageConfig, run_body_stage
+
+    report = run_body_stage(real_photo("ryota.png"), tmp_path / "out", BodyStageConfig(garment_masks="grabcut"))
+    assert report["garment_mask_source"] == "auto" and report["garments"] == []
+    assert "parser" not in report and not (tmp_path / "out" / "masks" / "parser_labels.png").exists()
