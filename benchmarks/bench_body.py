@@ -90,7 +90,8 @@ def _joints_camera(body, params, world_to_camera) -> np.ndarray:
     return j @ w2c[:3, :3].T + w2c[:3, 3]
 
 
-def run_synthetic(root: Path, out: Path, garment_masks: str = "parser", per_category: int | None = None) -> None:
+def run_synthetic(root: Path, out: Path, garment_masks: str = "parser", per_category: int | None = None,
+                  split: str | None = None, parser_model: str | None = None) -> None:
     from garverse.body.anny_body import get_body
     from garverse.geometry.iou import box_iou
     from garverse.core.body import BodyParams
@@ -99,6 +100,12 @@ def run_synthetic(root: Path, out: Path, garment_masks: str = "parser", per_cate
     body = get_body()
     rows = []
     views = sorted(root.glob("fine/*/*/renders/view_*/image.png"))
+    if split is not None:  # only the synthesis's train or test split (a parser trained on renders)
+        from garverse.io.synth_items import read_synth_index
+
+        index = read_synth_index(root)
+        views = [v for v in views if int(v.parent.parent.parent.name) in
+                 getattr(index.split[v.parent.parent.parent.parent.name], split)]
     if per_category is not None:  # the first N samples of each category
         keep = {}
         for v in views:
@@ -108,7 +115,7 @@ def run_synthetic(root: Path, out: Path, garment_masks: str = "parser", per_cate
                 keep[sample.parent.name].append(sample)
         chosen = {s for ss in keep.values() for s in ss[:per_category]}
         views = [v for v in views if v.parent.parent.parent in chosen]
-    stage = BodyStageConfig(garment_masks=garment_masks)
+    stage = BodyStageConfig(garment_masks=garment_masks, parser_model=parser_model)
     if not views:
         raise SystemExit(f"no renders under {root}/fine/*/*/renders/view_*/image.png")
     for img_path in views:
@@ -198,6 +205,8 @@ def main() -> None:
     ap.add_argument("--synthetic", default=None, help="garverse synth output directory (with renders)")
     ap.add_argument("--garment-masks", default="parser", choices=("parser", "grabcut"))
     ap.add_argument("--per-category", type=int, default=None, help="--synthetic: the first N samples per category")
+    ap.add_argument("--split", default=None, choices=("train", "test"), help="--synthetic: only this split's samples")
+    ap.add_argument("--parser-model", default=None, help="garment parser checkpoint (default: the shipped one)")
     args = ap.parse_args()
     from garverse.core.compute import configure_threads
 
@@ -206,7 +215,7 @@ def main() -> None:
     data = Path(args.data)
     out = Path(args.out)
     if args.synthetic:
-        run_synthetic(Path(args.synthetic), out, args.garment_masks, args.per_category)
+        run_synthetic(Path(args.synthetic), out, args.garment_masks, args.per_category, args.split, args.parser_model)
         return
     for name in ("coco_000000000785.jpg", "ryota.png"):
         timings: dict[str, list[float]] = {}

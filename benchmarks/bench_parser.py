@@ -98,7 +98,7 @@ def main() -> None:
     sets = {m: [] for m in methods}
     layouts = {m: [] for m in methods}
     confusion = {m: {c: {p: 0 for p in CATS + ("missed",)} for c in CATS} for m in methods}
-    times, failures = [], []
+    times, failures, garment_rows = [], [], []
     for pid in ids:
         rgb = np.asarray(Image.open(CCP / "images" / f"{pid}.jpg").convert("RGB"))
         lab = np.asarray(Image.open(CCP / "labels" / f"{pid}.png"))
@@ -120,6 +120,9 @@ def main() -> None:
             parsed = parse_person(parser, rgb, pm, person_box(pm, obs.landmark_box))
             times.append(time.perf_counter() - t)
             pred["parser"] = {g.category: g.visible for g in parsed.garments}
+            garment_rows += [{"photo": pid, "category": g.category, "confidence": round(g.confidence, 3),
+                              "area_fraction": g.evidence["area_fraction"], "labelled": g.category in gt_present}
+                             for g in parsed.garments]
             gm = garment_masks(rgb, pm, uv, vis)
             pred["grabcut"] = {}
             for g in guess_categories(gm, uv, vis):
@@ -172,6 +175,7 @@ def main() -> None:
                       "confusion": confusion[m]}
     print(json.dumps(summary, indent=1))
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    (out / "garments.json").write_text(json.dumps(garment_rows, indent=0))
 
 
 if __name__ == "__main__":

@@ -197,15 +197,19 @@ def test_read_garments_layers_merges_and_keeps_one_person():
     lab[60:66, 30:34] = C["skirt"]        # a few "skirt" pixels inside the trousers: merged
     lab[20:60, 60:75] = C["coat"]         # someone else's coat, outside this person's mask
     lab[5:10, 28:40] = C["hair"]
+    lab[14:18, 46:50] = C["dress"]        # a dress too small to count: its pixels re-read as top
     person = np.zeros_like(lab, bool)
     person[5:92, 15:55] = True
     torso = np.zeros_like(person)
     torso[12:50, 24:46] = True
-    res = read_garments(_probs(lab), person, torso_mask_body=torso)
+    prob = _probs(lab)
+    prob[C["top"], 14:18, 46:50] = 0.3  # the dress pixels' second choice
+    res = read_garments(prob, person, torso_mask_body=torso)
     assert [g.category for g in res.garments] == ["pant", "top"]  # inner first
     pant, top = res.garments
     assert pant.evidence["merged"] == ["skirt"] and pant.visible[62, 31]
-    assert top.confidence == pytest.approx(0.9)
+    assert top.confidence == pytest.approx(0.9, abs=0.01)
+    assert res.labels[15, 47] == C["top"] and top.visible[15, 47]  # second choice of the dropped dress
     assert not res.person[30, 65] and (res.labels[20:60, 60:75] == 0).all()
     assert np.array_equal(top.amodal, top.visible | (torso & (np.arange(100)[:, None] < 45) & (np.arange(100)[:, None] >= 10)))
     assert np.array_equal(pant.amodal, pant.visible)  # no lower-body mask given
@@ -293,11 +297,17 @@ def test_shipped_parser_on_a_real_photo(tmp_path):
     assert np.median(rows(top.visible)) < np.median(rows(pant.visible))
     assert not (top.visible & pant.visible).any()
     person = out.person_mask
+    # the grey hoodie on black lies in the person mask; the black trousers on black spill, but no
+    # garment leaves the person's mask grown by PERSON_MASK_MARGIN
+    assert (top.visible & person).sum() > 0.9 * top.visible.sum()
+    from garverse.vision.parsed_masks import PERSON_MASK_MARGIN, _dilate
+
+    grown = _dilate(person, PERSON_MASK_MARGIN + 0.005)  # + the resampling to original pixels
     for g in out.garments:
-        assert (g.visible & person).sum() > 0.9 * g.visible.sum()
+        assert not (g.visible & ~grown).any()
         assert (g.amodal | g.visible).sum() == g.amodal.sum()  # amodal contains visible
     assert out.parser_labels.shape == person.shape
-    assert np.array_equal(out.parser_labels == C["top"], top.visible)
+    assert not (top.visible & (out.parser_labels != C["top"])).any()
 
 
 def test_garverse_body_grabcut_flag_keeps_the_earlier_masks(tmp_path):

@@ -46,8 +46,10 @@ def run(args) -> int:
         cfg = dataclasses.replace(cfg, fit=dataclasses.replace(cfg.fit, iterations=args.iterations))
     report = run_body_stage(args.photo, args.out, cfg, args.person_mask, args.garment_mask)
     t = report["timings_s"]
+    garments = ", ".join(f"{g['category']} ({g['confidence']:.2f})" for g in report["garments"]) \
+        or report["garment_layout"]
     print(f"{args.out}: {report['num_people']} person(s), fitted #{args.person}; "
-          f"garments {report['garment_layout']} (unseen: {', '.join(report['unseen_garments']) or 'none'}); "
+          f"garments {garments} (unseen: {', '.join(report['unseen_garments']) or 'none'}); "
           f"unseen keypoints: {', '.join(report['unseen_keypoints']) or 'none'}")
     print("timings (s): " + json.dumps({k: round(v, 3) for k, v in t.items()}))
     return 0

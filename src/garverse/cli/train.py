@@ -42,6 +42,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="smoke: a few steps of a tiny network on a few photos (checks); ship: the shipped parser")
     g.add_argument("--synthetic", default=None,
                    help="also train on the render views of this synthesis's train split (garverse synth --out)")
+    g.add_argument("--init", default=None, help="start from this parser checkpoint's weights (fine-tuning)")
+    g.add_argument("--lr", type=float, default=None, help="Adam base learning rate (overrides the preset)")
     g.add_argument("--steps", type=int, default=None, help="optimiser steps (overrides the preset)")
     g.add_argument("--seed", type=int, default=None, help="seed (overrides the preset's 0)")
     g.add_argument("--resume", action="store_true", help="continue the run in --out from its last snapshot")
@@ -53,7 +55,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def _command(args: argparse.Namespace) -> str:
     """The command line that reproduces this run."""
     words = ["garverse", "train", args.model, "--data", str(args.data), "--out", str(args.out), "--preset", args.preset]
-    for flag, value in (("--steps", args.steps), ("--seed", args.seed), ("--synthetic", getattr(args, "synthetic", None))):
+    for flag, value in (("--steps", args.steps), ("--seed", args.seed), ("--synthetic", getattr(args, "synthetic", None)),
+                        ("--init", getattr(args, "init", None)), ("--lr", getattr(args, "lr", None))):
         if value is not None:
             words += [flag, str(value)]
     return shlex.join(words + (["--resume"] if args.resume else []))
@@ -88,6 +91,8 @@ def _with_overrides(train_config, args: argparse.Namespace):
         changes["steps"] = args.steps
     if args.seed is not None:
         changes["seed"] = args.seed
+    if getattr(args, "lr", None) is not None:
+        changes["learning_rate"] = args.lr
     return dataclasses.replace(train_config, **changes)
 
 
@@ -101,7 +106,7 @@ def run_parser(args: argparse.Namespace) -> int:
     config = dataclasses.replace(config, train=_with_overrides(config.train, args))
     configure_threads(config.train.compute.num_threads)
     result = train_parser(args.data, args.out, config, command=_command(args), resume=args.resume,
-                          synthetic=args.synthetic)
+                          synthetic=args.synthetic, init=args.init)
     print(json.dumps({"checkpoint": str(result.checkpoint), "steps": result.steps,
                       "final_train_loss": result.final_train_loss, "final_val_loss": result.final_val_loss,
                       "metrics": result.metrics, "seconds_per_step": round(result.seconds_per_step, 4)}, indent=2))

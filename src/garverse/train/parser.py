@@ -383,11 +383,12 @@ def parser_metrics(model: GarmentParser, dataset: ParserDataset, batch_size: int
 
 def train_parser(data_dir: str | os.PathLike, out_dir: str | os.PathLike, config: ParserTrainConfig,
                  command: str | None = None, resume: bool = False,
-                 synthetic: str | os.PathLike | None = None) -> TrainResult:
+                 synthetic: str | os.PathLike | None = None, init: str | os.PathLike | None = None) -> TrainResult:
     """Train the parser on CCP at ``data_dir`` (plus, with ``synthetic``, the render views of a
     synthesis's train split: :func:`load_synth_views`); writes ``out_dir``
     (``garverse.train.loop.train``; the model is ``garment_parser.safetensors``, loaded by
-    ``vision.parser.load_parser``). Validation is on CCP val only. Bad input raises
+    ``vision.parser.load_parser``); ``init``: start from that parser's weights (fine-tuning).
+    Validation is on CCP val only. Bad input raises
     ``ValueError`` before anything is written."""
     check_out_dir(out_dir, resume)
     data = read_ccp(data_dir)
@@ -400,13 +401,21 @@ def train_parser(data_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     weights = class_weights(tr_lab, config.class_weight_power)
     seed_everything(config.train.seed)
     model = GarmentParser(config.model)
+    if init is not None:  # fine-tune: start from a trained parser of the same architecture
+        from garverse.vision.parser import load_parser
+
+        start = load_parser(init)
+        if start.config != config.model:
+            raise ValueError(f"--init {init}: a parser of another architecture than the preset's")
+        model.load_state_dict(start.model.state_dict())
     train_set = ParserDataset(tr_img, tr_lab, config.model, config.augment, config.train.seed)
     val_set = ParserDataset(va_img, va_lab, config.model, dataclasses.replace(config.augment, enabled=False))
     counts = {"train_photos": len(tr_img) - n_synth, "val_photos": len(va_img),
               "parameters": int(sum(p.numel() for p in model.parameters())), "synthetic_views": n_synth}
     log.info("garment parser: %d train / %d val photos, %d parameters, %d synthetic views", *counts.values())
     metadata = {"command": command, "data": str(Path(data_dir).resolve()),
-                "synthetic": None if synthetic is None else str(Path(synthetic).resolve()), **counts,
+                "synthetic": None if synthetic is None else str(Path(synthetic).resolve()),
+                "init": None if init is None else str(Path(init).resolve()), **counts,
                 "classes": list(PARSER_CLASSES), "class_weights": weights.tolist(),
                 "parser_config": dataclass_to_dict(config)}
     extra = {"inputs": {"data": str(data_dir), "synthetic": None if synthetic is None else str(synthetic)},

@@ -13,7 +13,7 @@ the default of ``garverse body`` (``BodyStageConfig.garment_masks = "parser"``; 
    that overlap the person's MediaPipe mask (another person touching the crop is dropped).
 4. **Garments = the category classifier**: each garment class with at least
    :data:`PRESENCE_MIN_FRACTION` of the person's pixels is a garment of that category, its
-   confidence the mean probability of its class over its pixels. Two confusions the parser makes
+   confidence the mean probability of its class over its pixels (at least :data:`MIN_CONFIDENCE`). Two confusions the parser makes
    on one garment are merged: the smaller of skirt / pant when under :data:`MERGE_BELOW` of the
    larger (a skirt's shadowed folds read as trousers and back), and a "skirt" under a dress (a
    dress's lower half) when smaller than the dress.
@@ -36,6 +36,9 @@ from garverse.vision.parser import CLASS_COLOURS, GARMENT_CLASSES, PARSER_CLASSE
 
 #: A garment class covering less of the person's pixels than this is not a garment (stray pixels).
 PRESENCE_MIN_FRACTION = 0.02
+#: A garment whose class's mean probability over its pixels is below this is not a garment (on 80
+#: CCP *train* photos, 0.5 dropped 7 of 35 garments the labels lack and 2 of 168 they have).
+MIN_CONFIDENCE = 0.5
 #: Of two lower garments (skirt / pant) the smaller is merged into the larger below this area ratio.
 MERGE_BELOW = 0.35
 #: Guided filter radius (fraction of the person's box height) and regulariser (guide in 0..1).
@@ -45,6 +48,9 @@ GUIDED_EPS = 1e-3
 COMPONENT_MIN_FRACTION = 0.05
 #: A non-background component belongs to the person when this fraction of it lies in their mask.
 PERSON_OVERLAP_MIN = 0.3
+#: The parser's person pixels are kept within the person's (MediaPipe) mask grown by this fraction
+#: of its height (None: not limited).
+PERSON_MASK_MARGIN: float | None = 0.03
 #: Layering order of categories (inner first), shared with reconstruction.
 LAYER_ORDER: tuple[Category, ...] = ("pant", "skirt", "dress", "top", "coat")
 
@@ -102,6 +108,16 @@ def _components_overlapping(mask: np.ndarray, ref: np.ndarray, min_overlap: floa
     return keep[lab]
 
 
+def _dilate(mask: np.ndarray, fraction: float) -> np.ndarray:
+    """``mask`` grown by ``fraction`` of its rows' extent (an elliptical structuring element)."""
+    import cv2
+
+    rows = np.nonzero(mask.any(axis=1))[0]
+    r = max(1, int(round(fraction * (rows.max() - rows.min() + 1))))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return cv2.dilate(mask.astype(np.uint8), kernel) > 0
+
+
 def _drop_small_components(mask: np.ndarray) -> np.ndarray:
     from scipy.ndimage import label
 
@@ -146,45 +162,71 @@ def parse_person(parser: LoadedParser, rgb: np.ndarray, person_mask: np.ndarray,
     h, w = person_mask.shape
     cfg = parser.config
     frame = person_frame(box, cfg.input_height / cfg.input_width)
-    prob = probabilities_to_image(parse_frame(parser, rgb, frame), frame, (w, h))
+    crop_prob = parse_frame(parser, rgb, frame)
+    # only the frame's window of the photo can hold the person: map back, filter and read there
+    x0, y0 = max(0, int(np.floor(frame[0]))), max(0, int(np.floor(frame[1])))
+    x1, y1 = min(w, int(np.ceil(frame[2]))), min(h, int(np.ceil(frame[3])))
+    shifted = (frame[0] - x0, frame[1] - y0, frame[2] - x0, frame[3] - y0)
+    prob = probabilities_to_image(crop_prob, shifted, (x1 - x0, y1 - y0))
     radius = max(2, int(round(GUIDED_RADIUS_FRACTION * (box[3] - box[1]))))
-    return read_garments(_guided(prob, rgb, radius), person_mask, torso_mask_body, lower_body_mask, waist_row)
+    prob = _guided(prob, rgb[y0:y1, x0:x1], radius)
+    full = np.zeros((len(PARSER_CLASSES), h, w), np.float32)
+    full[0] = 1.0
+    full[:, y0:y1, x0:x1] = prob
+    return read_garments(full, person_mask, torso_mask_body, lower_body_mask, waist_row)
 
 
 def read_garments(prob: np.ndarray, person_mask: np.ndarray, torso_mask_body: np.ndarray | None = None,
                   lower_body_mask: np.ndarray | None = None, waist_row: int | None = None) -> ParsedPerson:
-    """Steps 3-5 of the module docstring on (C, H, W) class probabilities in photo pixels."""
+    """Steps 3-5 of the module docstring on (C, H, W) class probabilities in photo pixels.
+
+    A garment class that fails the presence or confidence test is excluded and the pixels re-read
+    without it (the argmax over the remaining classes: a hoodie's cuffs read as "coat" at low
+    confidence become the top's), until no class is dropped."""
     labels = prob.argmax(0).astype(np.uint8)
     person = _components_overlapping(labels != 0, person_mask.astype(bool), PERSON_OVERLAP_MIN)
-    labels[~person] = 0
+    if PERSON_MASK_MARGIN is not None and person_mask.any():
+        person &= _dilate(person_mask.astype(bool), PERSON_MASK_MARGIN)
     n_person = max(int(person.sum()), 1)
     idx = {c: PARSER_CLASSES.index(c) for c in GARMENT_CLASSES}
-    masks = {c: _drop_small_components(labels == idx[c]) for c in GARMENT_CLASSES}
-    merged: dict[str, list[str]] = {c: [] for c in GARMENT_CLASSES}
+    excluded: set[str] = set()
+    while True:
+        scores = prob.copy()
+        for c in excluded:
+            scores[idx[c]] = -1.0
+        labels = scores.argmax(0).astype(np.uint8)
+        labels[~person] = 0
+        masks = {c: _drop_small_components(labels == idx[c]) for c in GARMENT_CLASSES}
+        merged: dict[str, list[str]] = {c: [] for c in GARMENT_CLASSES}
 
-    def merge(small: str, big: str) -> None:
-        masks[big] |= masks[small]
-        labels[masks[small]] = idx[big]
-        masks[small] = np.zeros_like(masks[small])
-        merged[big].append(small)
+        def merge(small: str, big: str) -> None:
+            masks[big] |= masks[small]
+            labels[masks[small]] = idx[big]
+            masks[small] = np.zeros_like(masks[small])
+            merged[big].append(small)
 
-    area = {c: int(m.sum()) for c, m in masks.items()}
-    if area["skirt"] and area["pant"]:
-        small, big = sorted(("skirt", "pant"), key=area.get)
-        if area[small] < MERGE_BELOW * area[big]:
-            merge(small, big)
-    if area["dress"] and masks["skirt"].any() and area["skirt"] < area["dress"]:
-        merge("skirt", "dress")
-    garments = []
-    for c in LAYER_ORDER:
-        m = masks[c]
-        frac = float(m.sum()) / n_person
-        if frac < PRESENCE_MIN_FRACTION:
-            continue
-        conf = float(prob[idx[c]][m].mean())
-        garments.append(ParsedGarment(c, conf, m, amodal_mask(c, m, torso_mask_body, lower_body_mask, waist_row),
-                                      {"area_fraction": round(frac, 4), "merged": merged[c]}))
-    return ParsedPerson(labels, person, tuple(garments))
+        area = {c: int(m.sum()) for c, m in masks.items()}
+        if area["skirt"] and area["pant"]:
+            small, big = sorted(("skirt", "pant"), key=area.get)
+            if area[small] < MERGE_BELOW * area[big]:
+                merge(small, big)
+        if area["dress"] and masks["skirt"].any() and area["skirt"] < area["dress"]:
+            merge("skirt", "dress")
+        garments, dropped = [], set()
+        for c in LAYER_ORDER:
+            m = masks[c]
+            if not m.any():
+                continue
+            frac = float(m.sum()) / n_person
+            conf = float(prob[idx[c]][m].mean())
+            if frac < PRESENCE_MIN_FRACTION or conf < MIN_CONFIDENCE:
+                dropped.add(c)
+                continue
+            garments.append(ParsedGarment(c, conf, m, amodal_mask(c, m, torso_mask_body, lower_body_mask, waist_row),
+                                          {"area_fraction": round(frac, 4), "merged": merged[c]}))
+        if not dropped:
+            return ParsedPerson(labels, person, tuple(garments))
+        excluded |= dropped
 
 
 def region_of(category: str) -> str:
