@@ -318,3 +318,21 @@ def test_garverse_body_grabcut_flag_keeps_the_earlier_masks(tmp_path):
     report = run_body_stage(real_photo("ryota.png"), tmp_path / "out", BodyStageConfig(garment_masks="grabcut"))
     assert report["garment_mask_source"] == "auto" and report["garments"] == []
     assert "parser" not in report and not (tmp_path / "out" / "masks" / "parser_labels.png").exists()
+
+
+def test_dropping_a_garment_does_not_cascade():
+    """A low-confidence coat over much of a top is dropped and its pixels re-read as the top; the
+    top keeps the confidence of its own pixels (it is not dropped in turn)."""
+    from garverse.vision.parsed_masks import MIN_CONFIDENCE, read_garments
+
+    lab = np.zeros((100, 60), np.uint8)
+    lab[10:50, 10:50] = C["top"]
+    lab[20:50, 10:50] = C["coat"]
+    prob = _probs(lab)
+    prob[:, 20:50, 10:50] = 0.02
+    prob[C["coat"], 20:50, 10:50] = MIN_CONFIDENCE - 0.1
+    prob[C["top"], 20:50, 10:50] = MIN_CONFIDENCE - 0.2
+    res = read_garments(prob, lab > 0)
+    assert [g.category for g in res.garments] == ["top"]
+    top = res.garments[0]
+    assert top.confidence == pytest.approx(0.9) and top.visible[10:50, 10:50].all()

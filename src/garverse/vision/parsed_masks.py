@@ -180,28 +180,30 @@ def read_garments(prob: np.ndarray, person_mask: np.ndarray, torso_mask_body: np
                   lower_body_mask: np.ndarray | None = None, waist_row: int | None = None) -> ParsedPerson:
     """Steps 3-5 of the module docstring on (C, H, W) class probabilities in photo pixels.
 
-    A garment class that fails the presence or confidence test is excluded and the pixels re-read
-    without it (the argmax over the remaining classes: a hoodie's cuffs read as "coat" at low
-    confidence become the top's), until no class is dropped."""
+    Which garments there are is decided on the argmax labels (presence and confidence); the pixels
+    of a garment class that fails are then re-read without it (the argmax over the remaining
+    classes: a hoodie's cuffs read as "coat" at low confidence become the top's). Confidence and
+    presence are those of the first reading, so re-read pixels (of low probability for their
+    second choice) do not drag a kept garment's confidence down."""
     labels = prob.argmax(0).astype(np.uint8)
     person = _components_overlapping(labels != 0, person_mask.astype(bool), PERSON_OVERLAP_MIN)
     if PERSON_MASK_MARGIN is not None and person_mask.any():
         person &= _dilate(person_mask.astype(bool), PERSON_MASK_MARGIN)
     n_person = max(int(person.sum()), 1)
     idx = {c: PARSER_CLASSES.index(c) for c in GARMENT_CLASSES}
-    excluded: set[str] = set()
-    while True:
+
+    def read(excluded: set[str]):
         scores = prob.copy()
         for c in excluded:
             scores[idx[c]] = -1.0
-        labels = scores.argmax(0).astype(np.uint8)
-        labels[~person] = 0
-        masks = {c: _drop_small_components(labels == idx[c]) for c in GARMENT_CLASSES}
+        lab = scores.argmax(0).astype(np.uint8)
+        lab[~person] = 0
+        masks = {c: _drop_small_components(lab == idx[c]) for c in GARMENT_CLASSES}
         merged: dict[str, list[str]] = {c: [] for c in GARMENT_CLASSES}
 
         def merge(small: str, big: str) -> None:
             masks[big] |= masks[small]
-            labels[masks[small]] = idx[big]
+            lab[masks[small]] = idx[big]
             masks[small] = np.zeros_like(masks[small])
             merged[big].append(small)
 
@@ -212,21 +214,28 @@ def read_garments(prob: np.ndarray, person_mask: np.ndarray, torso_mask_body: np
                 merge(small, big)
         if area["dress"] and masks["skirt"].any() and area["skirt"] < area["dress"]:
             merge("skirt", "dress")
-        garments, dropped = [], set()
-        for c in LAYER_ORDER:
-            m = masks[c]
-            if not m.any():
-                continue
-            frac = float(m.sum()) / n_person
-            conf = float(prob[idx[c]][m].mean())
-            if frac < PRESENCE_MIN_FRACTION or conf < MIN_CONFIDENCE:
-                dropped.add(c)
-                continue
-            garments.append(ParsedGarment(c, conf, m, amodal_mask(c, m, torso_mask_body, lower_body_mask, waist_row),
-                                          {"area_fraction": round(frac, 4), "merged": merged[c]}))
-        if not dropped:
-            return ParsedPerson(labels, person, tuple(garments))
-        excluded |= dropped
+        return lab, masks, merged
+
+    labels, masks, merged = read(set())
+    stats, dropped = {}, set()
+    for c in GARMENT_CLASSES:
+        m = masks[c]
+        if not m.any():
+            continue
+        stats[c] = (float(m.sum()) / n_person, float(prob[idx[c]][m].mean()))
+        if stats[c][0] < PRESENCE_MIN_FRACTION or stats[c][1] < MIN_CONFIDENCE:
+            dropped.add(c)
+    if dropped:
+        labels, masks, merged2 = read(dropped)
+        merged = {c: sorted(set(merged[c]) | set(merged2[c])) for c in GARMENT_CLASSES}
+    garments = []
+    for c in LAYER_ORDER:
+        if c in dropped or c not in stats or not masks[c].any():
+            continue
+        m = masks[c]
+        garments.append(ParsedGarment(c, stats[c][1], m, amodal_mask(c, m, torso_mask_body, lower_body_mask, waist_row),
+                                      {"area_fraction": round(float(m.sum()) / n_person, 4), "merged": merged[c]}))
+    return ParsedPerson(labels, person, tuple(garments))
 
 
 def region_of(category: str) -> str:
