@@ -23,13 +23,25 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-side", type=int, default=None,
                    help="longest side processed (larger photos are downscaled, results mapped back)")
     p.add_argument("--iterations", type=int, default=None, help="body-fit L-BFGS evaluations")
+    add_mask_arguments(p)
+    p.set_defaults(run=run)
+    return p
+
+
+def add_mask_arguments(p: argparse.ArgumentParser) -> None:
+    """``--grabcut`` and ``--parser-model`` (``garverse body`` and ``garverse reconstruct``)."""
     p.add_argument("--grabcut", action="store_true",
                    help="garment masks from GrabCut seeded by body regions, categories by rules (the earlier "
                         "method, for comparison) instead of the learned garment parser")
     p.add_argument("--parser-model", default=None,
                    help="garment parser checkpoint (garverse train parser); default: the shipped parser")
-    p.set_defaults(run=run)
-    return p
+
+
+def mask_settings(args: argparse.Namespace) -> dict:
+    """The ``BodyStageConfig`` fields of :func:`add_mask_arguments`; ``ValueError`` for a missing model."""
+    if args.parser_model and not Path(args.parser_model).is_file():
+        raise ValueError(f"--parser-model {args.parser_model}: no such file")
+    return {"garment_masks": "grabcut" if args.grabcut else "parser", "parser_model": args.parser_model}
 
 
 def run(args) -> int:
@@ -37,9 +49,7 @@ def run(args) -> int:
     from garverse.recon.body_stage import BodyStageConfig, run_body_stage
 
     configure_threads()
-    cfg = BodyStageConfig(person=args.person, garment_masks="grabcut" if args.grabcut else "parser", parser_model=args.parser_model)
-    if args.parser_model and not Path(args.parser_model).is_file():
-        raise ValueError(f"--parser-model {args.parser_model}: no such file")
+    cfg = BodyStageConfig(person=args.person, **mask_settings(args))
     if args.max_side:
         cfg = dataclasses.replace(cfg, max_side_px=args.max_side)
     if args.iterations:

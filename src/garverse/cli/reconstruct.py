@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from garverse.core.categories import CATEGORIES
+from garverse.cli.body import add_mask_arguments, mask_settings
 
 logger = logging.getLogger(__name__)
 
@@ -32,11 +33,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-fit", action="store_true", help="skip the silhouette fit (the plain LBS-posed garments)")
     p.add_argument("--coarse-model", default=None,
                    help="coarse estimator checkpoint (garverse train coarse); default: each category's template")
-    p.add_argument("--grabcut", action="store_true",
-                   help="garment masks from GrabCut seeded by body regions, categories by rules (the earlier "
-                        "method, for comparison) instead of the learned garment parser")
-    p.add_argument("--parser-model", default=None,
-                   help="garment parser checkpoint (garverse train parser); default: the shipped parser")
+    add_mask_arguments(p)
     p.set_defaults(run=run)
     return p
 
@@ -68,10 +65,7 @@ def run(args) -> int:
     if (args.mask or args.person_mask) and len(photos) != 1:
         raise ValueError("--mask / --person-mask go with exactly one photo")
     base = ReconstructConfig(coarse_model=args.coarse_model)
-    base = dataclasses.replace(base, body=dataclasses.replace(base.body, garment_masks="grabcut" if args.grabcut else "parser",
-                                                              parser_model=args.parser_model))
-    if args.parser_model and not Path(args.parser_model).is_file():
-        raise ValueError(f"--parser-model {args.parser_model}: no such file")
+    base = dataclasses.replace(base, body=dataclasses.replace(base.body, **mask_settings(args)))
     if args.no_fit:
         base = dataclasses.replace(base, silhouette_fit=None)
     if args.coarse_model and not Path(args.coarse_model).is_file():

@@ -1,4 +1,4 @@
-"""``garverse train <model>``: train a learned estimator on a synthesis (``garverse synth``)."""
+"""``garverse train <model>``: train a learned model (on a synthesis, ``garverse synth``, or on real labelled photos)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ PARSER_PRESET_NAMES = ("smoke", "ship")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("train", help="train a learned estimator on a synthesis",
+    p = subparsers.add_parser("train", help="train a learned model (coarse estimator, garment parser)",
                               description=__doc__.splitlines()[0])
     models = p.add_subparsers(dest="model", required=True)
     c = models.add_parser(
@@ -23,13 +23,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "the test split. Writes DIR/coarse_estimator.safetensors (weights, config and PCA models), "
                     "DIR/loss_curve.png, DIR/resume.safetensors and DIR/manifest.json (docs/training.md).")
     c.add_argument("--data", required=True, help="synthesis directory (garverse synth --out), with renders and PCA")
-    c.add_argument("--out", required=True, help="output directory (new or empty; with --resume, a run to continue)")
-    c.add_argument("--preset", choices=COARSE_PRESET_NAMES, default="ship",
-                   help="smoke: a few steps of a small network (checks); ship: the shipped estimator")
-    c.add_argument("--steps", type=int, default=None, help="optimiser steps (overrides the preset)")
-    c.add_argument("--seed", type=int, default=None, help="seed (overrides the preset's 0)")
-    c.add_argument("--resume", action="store_true", help="continue the run in --out from its last snapshot")
-    c.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_run_arguments(c, COARSE_PRESET_NAMES,
+                       "smoke: a few steps of a small network (checks); ship: the shipped estimator")
     c.set_defaults(run=run_coarse)
     g = models.add_parser(
         "parser", help="the garment parser: photo -> per-pixel garment, skin, hair, footwear labels",
@@ -37,19 +32,24 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "shared/data/ccp) and validate it on its val split. Writes DIR/garment_parser.safetensors, "
                     "DIR/loss_curve.png, DIR/resume.safetensors and DIR/manifest.json (docs/training.md).")
     g.add_argument("--data", required=True, help="CCP directory (images/, labels/, labels.json, split.json)")
-    g.add_argument("--out", required=True, help="output directory (new or empty; with --resume, a run to continue)")
-    g.add_argument("--preset", choices=PARSER_PRESET_NAMES, default="ship",
-                   help="smoke: a few steps of a tiny network on a few photos (checks); ship: the shipped parser")
+    _add_run_arguments(g, PARSER_PRESET_NAMES,
+                       "smoke: a few steps of a tiny network on a few photos (checks); ship: the shipped parser")
     g.add_argument("--synthetic", default=None,
                    help="also train on the render views of this synthesis's train split (garverse synth --out)")
     g.add_argument("--init", default=None, help="start from this parser checkpoint's weights (fine-tuning)")
     g.add_argument("--lr", type=float, default=None, help="Adam base learning rate (overrides the preset)")
-    g.add_argument("--steps", type=int, default=None, help="optimiser steps (overrides the preset)")
-    g.add_argument("--seed", type=int, default=None, help="seed (overrides the preset's 0)")
-    g.add_argument("--resume", action="store_true", help="continue the run in --out from its last snapshot")
-    g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.set_defaults(run=run_parser)
     return p
+
+
+def _add_run_arguments(p: argparse.ArgumentParser, presets: tuple[str, ...], preset_help: str) -> None:
+    """The arguments every ``garverse train <model>`` has: output, preset, steps, seed, resume, progress."""
+    p.add_argument("--out", required=True, help="output directory (new or empty; with --resume, a run to continue)")
+    p.add_argument("--preset", choices=presets, default="ship", help=preset_help)
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps (overrides the preset)")
+    p.add_argument("--seed", type=int, default=None, help="seed (overrides the preset's 0)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last snapshot")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _command(args: argparse.Namespace) -> str:
@@ -69,14 +69,13 @@ def run_coarse(args: argparse.Namespace) -> int:
     from garverse.train.coarse import COARSE_PRESETS, train_coarse
 
     config = COARSE_PRESETS[args.preset]
-    changes = {"show_progress": not args.no_progress}
-    if args.steps is not None:
-        changes["steps"] = args.steps
-    if args.seed is not None:
-        changes["seed"] = args.seed
-    config = dataclasses.replace(config, train=dataclasses.replace(config.train, **changes))
+    config = dataclasses.replace(config, train=_with_overrides(config.train, args))
     configure_threads(config.train.compute.num_threads)
-    result = train_coarse(args.data, args.out, config, command=_command(args), resume=args.resume)
+    return _report(train_coarse(args.data, args.out, config, command=_command(args), resume=args.resume))
+
+
+def _report(result) -> int:
+    """Print a finished run's summary (JSON) and return the exit status."""
     print(json.dumps({"checkpoint": str(result.checkpoint), "steps": result.steps,
                       "final_train_loss": result.final_train_loss, "final_val_loss": result.final_val_loss,
                       "metrics": result.metrics, "seconds_per_step": round(result.seconds_per_step, 4)}, indent=2))
@@ -105,9 +104,5 @@ def run_parser(args: argparse.Namespace) -> int:
     config = PARSER_PRESETS[args.preset]
     config = dataclasses.replace(config, train=_with_overrides(config.train, args))
     configure_threads(config.train.compute.num_threads)
-    result = train_parser(args.data, args.out, config, command=_command(args), resume=args.resume,
-                          synthetic=args.synthetic, init=args.init)
-    print(json.dumps({"checkpoint": str(result.checkpoint), "steps": result.steps,
-                      "final_train_loss": result.final_train_loss, "final_val_loss": result.final_val_loss,
-                      "metrics": result.metrics, "seconds_per_step": round(result.seconds_per_step, 4)}, indent=2))
-    return 0
+    return _report(train_parser(args.data, args.out, config, command=_command(args), resume=args.resume,
+                                synthetic=args.synthetic, init=args.init))

@@ -153,3 +153,18 @@ def load_checkpoint(path: str | os.PathLike, config_cls: type[T], device: str = 
     except (KeyError, ValueError) as exc:  # JSONDecodeError, ConfigDictError, the config's own checks
         raise CheckpointError(f"{path}: unreadable config or metadata: {exc}") from exc
     return LoadedCheckpoint(state_dict, config, metadata)
+
+
+def load_module(path: str | os.PathLike, config_cls: type[T], build, device: str = "cpu"):
+    """``(module, config, metadata)``: the checkpoint's config, ``build(config)`` (a
+    ``torch.nn.Module``) on ``device`` with the checkpoint's tensors loaded strictly, in eval mode.
+    Raises :class:`CheckpointError` as :func:`load_checkpoint` does, and when the tensors do not fit
+    the module the config builds."""
+    state_dict, config, metadata = load_checkpoint(path, config_cls, device)
+    module = build(config).to(device)
+    try:
+        module.load_state_dict(state_dict, strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: tensors do not fit the saved config: {exc}") from exc
+    module.eval()
+    return module, config, metadata

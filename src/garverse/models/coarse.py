@@ -399,13 +399,7 @@ def load_coarse_estimator(path: str | os.PathLike, device: str = "cpu") -> Loade
     ``coarse_estimator.safetensors``): the network, its config and its PCA models.
     Raises ``garverse.io.checkpoint.CheckpointError`` (a ``ValueError``) naming the file when it
     is missing, damaged, or not a coarse estimator."""
-    from garverse.io.checkpoint import CheckpointError, load_checkpoint
+    from garverse.io.checkpoint import load_module
 
-    state_dict, config, _ = load_checkpoint(path, CoarseEstimatorConfig, device)
-    model = CoarseEstimator(config).to(device)
-    try:
-        model.load_state_dict(state_dict, strict=True)
-    except RuntimeError as exc:
-        raise CheckpointError(f"{path}: tensors do not fit the saved config: {exc}") from exc
-    model.eval()
+    model, config, _ = load_module(path, CoarseEstimatorConfig, CoarseEstimator, device)
     return LoadedCoarseEstimator(model, config, model.pca_models())

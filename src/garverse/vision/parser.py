@@ -207,15 +207,9 @@ def load_parser(path=None, device: str = "cpu") -> LoadedParser:
 
 @functools.lru_cache(maxsize=2)
 def _load_parser_cached(path: str, device: str) -> LoadedParser:
-    from garverse.io.checkpoint import CheckpointError, load_checkpoint
+    from garverse.io.checkpoint import load_module
 
-    state_dict, config, _ = load_checkpoint(path, ParserConfig, device)
-    model = GarmentParser(config).to(device)
-    try:
-        model.load_state_dict(state_dict, strict=True)
-    except RuntimeError as exc:
-        raise CheckpointError(f"{path}: tensors do not fit the saved config: {exc}") from exc
-    model.eval()
+    model, config, _ = load_module(path, ParserConfig, GarmentParser, device)
     return LoadedParser(model, config)
 
 
