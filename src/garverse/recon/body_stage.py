@@ -283,6 +283,7 @@ def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
     from garverse.io.body_output import (BodyOutput, FoundGarment, GarmentMaskImages, write_body_output,
                                          write_body_report)
     from garverse.vision.parsed_masks import labels_colour_image
+    from garverse.vision.parser import PARSER_CLASSES
     from garverse.io.layout import BODY_OUTPUT_FILES
     from garverse.io.manifest import write_manifest
 
@@ -306,6 +307,8 @@ def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
         "garments": [{"category": g.category, "confidence": round(g.confidence, 4), "evidence": g.evidence,
                       "files": {k: BODY_OUTPUT_FILES.garment_mask(g.category, k) for k in ("visible", "amodal")}}
                      for g in res.masks.garments],
+        **({} if res.masks.parser_labels is None else {"parser": {
+            "classes": list(PARSER_CLASSES), "model": str(config.parser_model) if config.parser_model else "shipped"}}),
         "fit_energies": res.fit.losses,
         "keypoints_uv_fitted_original_px": img.processed_to_original_uv(res.fit.keypoints_uv).tolist(),
     }
@@ -322,11 +325,6 @@ def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
                                     img.mask_to_original(g.amodal).astype(bool)) for g in res.masks.garments),
         parser_labels=None if res.masks.parser_labels is None else img.mask_to_original(res.masks.parser_labels),
         parser_colour=None if res.masks.parser_labels is None else labels_colour_image(res.masks.parser_labels))
-    if res.masks.parser_labels is not None:
-        from garverse.vision.parser import PARSER_CLASSES
-
-        report["parser"] = {"classes": list(PARSER_CLASSES),
-                            "model": str(config.parser_model) if config.parser_model else "shipped"}
     with atomic_dir(out_dir) as tmp:
         write_body_output(tmp, output)
         res.timings_s["write"] = time.perf_counter() - t

@@ -84,10 +84,10 @@ class GarmentMasks(GarmentMaskImages):
     def label_image(self) -> np.ndarray:
         """(H, W) uint8 visible labels (:data:`LABELS`)."""
         out = np.zeros(self.upper_visible.shape, np.uint8)
-        if self.source == "parser":  # regions painted inner to outer
+        if self.source == "parser":  # one argmax label map: the regions' visible masks are disjoint
             out[self.lower_visible] = LABELS["lower"]
             out[self.upper_visible] = LABELS["upper"]
-            out[self.full_visible & ~self.upper_visible] = LABELS["full"]
+            out[self.full_visible] = LABELS["full"]
             return out
         if self.layout == "full":
             out[self.full_visible] = LABELS["full"]

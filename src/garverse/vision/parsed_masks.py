@@ -238,11 +238,6 @@ def read_garments(prob: np.ndarray, person_mask: np.ndarray, torso_mask_body: np
     return ParsedPerson(labels, person, tuple(garments))
 
 
-def region_of(category: str) -> str:
-    """The garment mask region ("upper", "lower", "full") a category's masks are summarised in."""
-    return category_spec(category).region
-
-
 def masks_from_parsed(parsed: ParsedPerson, unseen: tuple[str, ...] = ()):
     """``vision.masks.GarmentMasks`` of a parsed person: the six region masks summarise the
     garments (upper: top; lower: pant, skirt; full: dress, coat), ``garments`` holds each one;
@@ -252,7 +247,7 @@ def masks_from_parsed(parsed: ParsedPerson, unseen: tuple[str, ...] = ()):
     shape = parsed.labels.shape
     reg = {f"{r}_{k}": np.zeros(shape, bool) for r in ("upper", "lower", "full") for k in ("visible", "amodal")}
     for g in parsed.garments:
-        r = region_of(g.category)
+        r = category_spec(g.category).region
         reg[f"{r}_visible"] |= g.visible
         reg[f"{r}_amodal"] |= g.amodal
     layout = "+".join(g.category for g in parsed.garments) or "none"
