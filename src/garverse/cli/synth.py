@@ -12,8 +12,8 @@ def add_parser(sub) -> None:
                        description="Build the Garment Style, Local Detail and Garment Deformation databases, "
                                    "compose fine garments with paired renders, and fit the PCA garment models.")
     p.add_argument("--out", required=True, help="output directory (created; a rerun resumes it)")
-    p.add_argument("--preset", choices=["mini", "default"], default="default",
-                   help="mini: 2 tiny samples per category (tests, quick look); default: 20 per category")
+    p.add_argument("--preset", choices=["mini", "default", "train"], default="default",
+                   help="mini: 2 tiny samples per category (tests, quick look); default: 20 per category; train: the estimators' training data, 200 per category")
     p.add_argument("--category", action="append", default=None,
                    help="garment category (repeatable; default: all five)")
     p.add_argument("--count", type=int, default=None, help="fine samples per category (overrides the preset)")
@@ -21,6 +21,9 @@ def add_parser(sub) -> None:
                    help="render width = height in pixels (overrides the preset: mini 128, default 512)")
     p.add_argument("--seed", type=int, default=0, help="master seed (same seed -> same dataset)")
     p.add_argument("--workers", type=int, default=2, help="worker processes")
+    p.add_argument("--pack", default=None, metavar="DIR|none",
+                   help="packed simulated databases to unpack instead of simulating (scripts/pack_lod.py); "
+                        "default for --preset train: the repository's data/lod; 'none' simulates everything")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
@@ -40,6 +43,18 @@ def run(args: argparse.Namespace) -> int:
     if args.image_size is not None:
         cfg = cfg.with_image_size(args.image_size)
 
+    pack = None
+    pack_dir = args.pack
+    if pack_dir is None and args.preset == "train":
+        from garverse.synth.pack import default_pack_dir
+
+        pack_dir = default_pack_dir()
+    if pack_dir is not None and str(pack_dir).lower() != "none":
+        from garverse.synth.pack import open_pack
+
+        pack = open_pack(pack_dir)
+        pack.check_compatible(cfg)
+
     bars = {}
     progress = None
     if not args.no_progress:
@@ -52,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
             bars[db].refresh()
 
     try:
-        manifest = run_synth(cfg, args.out, progress)
+        manifest = run_synth(cfg, args.out, progress, pack=pack)
     finally:
         for b in bars.values():
             b.close()

@@ -114,4 +114,12 @@ DEFAULT = SynthConfig()
 MINI = replace(DEFAULT, num_fine=2, min_style=2, renders_per_sample=1, detail_smoothing_iterations=20,
                drape=TEST, deform=TEST, wrinkle=TEST).with_image_size(128)
 
-PRESETS: dict[str, SynthConfig] = {"default": DEFAULT, "mini": MINI}
+#: Training data of the learned estimators (issue 8): 200 fine samples per category from 34 style
+#: garments (K = 32 PCA components need at least 33), 4 detail and 16 deformation pairs, two 256 px
+#: views per sample. Its three databases are simulated once (about 1-2.5 min of one core per item)
+#: and committed packed (``synth.pack``, ``data/lod/``); ``garverse synth --preset train`` unpacks
+#: them and composes and renders only the fine samples (a few seconds each).
+TRAIN = replace(DEFAULT, num_fine=200, style_per_fine=0.17, detail_per_fine=0.02,
+                deformation_per_fine=0.08).with_image_size(256)
+
+PRESETS: dict[str, SynthConfig] = {"default": DEFAULT, "mini": MINI, "train": TRAIN}

@@ -100,13 +100,23 @@ def split_indices(num: int, test_fraction: float, seed: int, category_index: int
     return {"train": sorted(int(i) for i in perm[n_test:]), "test": sorted(int(i) for i in perm[:n_test])}
 
 
-def run_synth(config: SynthConfig, out_dir: str | os.PathLike, progress: ProgressFn | None = None) -> dict:
-    """Run (or resume) a synthesis. Returns the final run manifest."""
+def run_synth(config: SynthConfig, out_dir: str | os.PathLike, progress: ProgressFn | None = None,
+              pack=None) -> dict:
+    """Run (or resume) a synthesis. Returns the final run manifest.
+
+    ``pack``: a :class:`garverse.synth.pack.LodPack` of simulated databases made with the same
+    database settings (checked first); its style / detail / deformation items are unpacked instead
+    of simulated, the others simulated as usual.
+    """
     from garverse.core.categories import category_spec
 
     root = Path(out_dir)
+    if pack is not None:
+        pack.check_compatible(config)
     _check_writable(root)
     manifest = _load_or_create_manifest(root, config)
+    if pack is not None:
+        manifest["pack"] = {"path": str(pack.path), "made_by": pack.manifest.get("made_by")}
     manifest["config"] = dataclass_to_dict(config)
     db_manifests = {}
     for db in DATABASES:
@@ -128,6 +138,16 @@ def run_synth(config: SynthConfig, out_dir: str | os.PathLike, progress: Progres
             done = len(tasks) - len(pending)
             if progress:
                 progress(db, done, len(tasks))
+            if pack is not None:
+                packed = [(c, i) for c, i in pending if pack.has(db, c, i)]
+                for c, i in packed:
+                    items[f"{c}/{i:05d}"] = pack.unpack(db, c, i, root)
+                    done += 1
+                    if progress:
+                        progress(db, done, len(tasks))
+                unpacked = set(packed)
+                pending = [t for t in pending if t not in unpacked]
+                logger.info("%s: %d unpacked, %d to simulate", db, len(packed), len(pending))
             if pool is None:
                 results = (((c, i), _run_item(db, config, c, i, str(root))) for c, i in pending)
             else:
