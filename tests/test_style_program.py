@@ -80,8 +80,11 @@ def test_shorts_to_full_trousers_and_fitted_to_oversized_coat():
     leg = get_template("pant").boundary("left_leg").vertex_indices
     m = mean_body_context().measurements
     assert _garment("pant", leg_length=0.0)[leg, 2].mean() > m.z_knee + 0.15
-    assert _garment("pant", leg_length=1.0)[leg, 2].mean() < m.z_ankle + 0.05
-    hem = get_template("coat").boundary("hem").vertex_indices
+    # Full length ends 6 cm up the leg's axis from the ankle joint (below, its section takes in the heel).
+    assert _garment("pant", leg_length=1.0)[leg, 2].mean() < m.z_ankle + 0.08
+    # The coat's hem: the bottom row of its opening loop.
+    topo = topology("coat")
+    hem = np.flatnonzero(topo.vertex_lattice[:, 1] == 0)
     fitted = _garment("coat", ease=0.03, length=0.0)
     oversized = _garment("coat", ease=0.12, length=0.0)
     width = lambda v: np.ptp(v[hem, 0])

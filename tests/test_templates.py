@@ -87,10 +87,13 @@ def test_boundary_positions_make_sense():
         t = get_template(cat)
         z = {b.name: t.mesh.vertices[b.vertex_indices, 2].mean() for b in t.boundaries}
         x = {b.name: t.mesh.vertices[b.vertex_indices, 0].mean() for b in t.boundaries}
-        top = "waist" if "waist" in z else "neck"
+        top = next(n for n in ("waist", "neck", "opening") if n in z)
         for name in z:
-            if name != top:
+            if name != top and top != "opening":
                 assert z[name] < z[top]
+            if top == "opening":  # hem, front edges and neckline: it spans the coat's height
+                loop = t.mesh.vertices[t.boundaries[0].vertex_indices, 2]
+                assert loop.max() - loop.min() > 0.5
             if name.startswith("left"):
                 assert x[name] > 0.05
             if name.startswith("right"):

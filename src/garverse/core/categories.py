@@ -35,7 +35,9 @@ class LayoutDims:
     tube:     rows, cols (= cells across one panel).
     trousers: leg_rows (hem->crotch), band_rows (crotch->waist), leg_cols (per leg), gap_cols.
     tee:      torso_rows (hem->armpit), yoke_rows (armpit->shoulder, = sleeve width rows),
-              torso_cols, sleeve_cols (per sleeve, armhole->cuff), neck_cols (neck opening width).
+              torso_cols, sleeve_cols (per sleeve, armhole->cuff), neck_cols (neck opening width),
+              collar_rows (a collar band on the neck opening; 0 = none), front_opening (the front
+              panel is cut open up its middle: an open-front coat).
     """
 
     kind: LayoutKind
@@ -50,6 +52,8 @@ class LayoutDims:
     torso_cols: int = 0
     sleeve_cols: int = 0
     neck_cols: int = 0
+    collar_rows: int = 0
+    front_opening: bool = False
 
 
 @dataclass(frozen=True)
@@ -87,6 +91,10 @@ class TeeProgram:
     hang: float
     hang_from: BodyHeight
     has_flare: bool
+    sleeve_taper: float = 0.0
+    """Fraction of the sleeve's ease and straight fall (``sleeve_width``) lost from the armhole to
+    the cuff: 0 = as wide at the cuff as at the armhole; a coat keeps a roomy armhole over a
+    narrower cuff."""
 
 
 @dataclass(frozen=True)
@@ -98,8 +106,8 @@ class CategorySpec:
         class_id: stable integer id (classifier index, dataset seed component).
         region: where it sits on the body.
         layout: the panel lattice.
-        boundaries: boundary loop names in template order (the first is held in simulations: the
-            waistband or the collar).
+        boundaries: boundary loop names in template order (what simulations hold is the layout's:
+            the waist row, or the neckline seam of ``tee`` garments; ``GarmentTemplate.held``).
         style: the style space's parameters, in vector order.
         companion: the garment of another category worn with it in renders (None: worn alone).
         registration: the registration schedule.
@@ -131,9 +139,13 @@ _FLARE = "hem flare: 0 = pencil (hangs straight from the hips) ... 1 = circle (w
 _SLEEVE_W = "sleeve ease added to the arm's half-widths: 0 = fitted (+8 mm) ... 1 = wide (+5.3 cm), falling straight"
 _NECK_D = "front neckline depth below the neck base [m]"
 _NECK_W = "neck opening half-width beyond the neck's radius + 1 cm [m]"
+_COLLAR_H = "collar band width [m]: 0.01 = a binding (no collar) ... a tall or wide collar"
+_COLLAR_F = "0 = stand collar ... 1 = folded down over a stand of half its width (shirt collar)"
 
 #: Lattice sizes put every template in the 4k-12k vertex range with edge lengths of ~1-2.5 cm on
-#: the mean body. Style ranges span real garments: mini to floor-length skirts and dresses, pencil
+#: the mean body. Defaults (the templates) are ordinary garments with ordinary openings: a T-shirt
+#: (short-sleeve opening 39 cm around), straight full-length trousers (leg openings 39 cm), a
+#: hip-length open jacket with a folded collar (cuffs 35 cm), an above-knee skirt, a sleeveless dress. Style ranges span real garments: mini to floor-length skirts and dresses, pencil
 #: to circle flare, sleeveless to long sleeves, shorts to full trousers, fitted to oversized coats.
 _SPECS: tuple[CategorySpec, ...] = (
     CategorySpec(
@@ -166,31 +178,39 @@ _SPECS: tuple[CategorySpec, ...] = (
     ),
     CategorySpec(
         "coat", 2, "full",
-        LayoutDims("tee", torso_rows=64, yoke_rows=16, torso_cols=48, sleeve_cols=32, neck_cols=16),
-        ("neck", "hem", "left_cuff", "right_cuff"),
+        LayoutDims("tee", torso_rows=64, yoke_rows=16, torso_cols=48, sleeve_cols=32, neck_cols=16,
+                   collar_rows=6, front_opening=True),
+        ("opening", "left_cuff", "right_cuff"),
         (
-            _p("length", 0.0, 1.0, 0.4, "frac", "hem height: 0 = hip (5 cm below the widest hip) ... 1 = ankle"),
-            _p("ease", 0.03, 0.12, 0.05, "m", "looseness of the body: fitted ... oversized [m]"),
+            _p("length", 0.0, 1.0, 0.15, "frac", "hem height: 0 = hip (5 cm below the widest hip) ... 1 = ankle"),
+            _p("ease", 0.03, 0.12, 0.04, "m", "looseness of the body: fitted ... oversized [m]"),
             _p("flare", 0.0, 0.6, 0.1, "frac", _FLARE),
             _p("sleeve_length", 0.5, 1.0, 0.95, "frac", "sleeve length as a fraction of shoulder-to-wrist"),
-            _p("sleeve_width", 0.2, 1.0, 0.5, "frac", _SLEEVE_W),
+            _p("sleeve_width", 0.2, 1.0, 0.5, "frac", _SLEEVE_W + " (at the armhole; tapering to the cuff)"),
             _p("neck_depth", 0.0, 0.18, 0.05, "m", _NECK_D),
             _p("neck_width", 0.0, 0.06, 0.02, "m", _NECK_W),
+            _p("front_overlap", -0.16, 0.08, -0.04, "m", "how far the fronts cross at the centre line [m]: "
+               "< 0 open (a gap between the front edges), 0 edge to edge, > 0 buttoned with overlap"),
+            _p("collar_height", 0.01, 0.09, 0.06, "m", _COLLAR_H),
+            _p("collar_fold", 0.0, 1.0, 0.8, "frac", _COLLAR_F),
         ),
         companion="pant", registration="stiff_start",
-        tee=TeeProgram(("hip", -0.05), ("ankle", 0.02), hang=0.9, hang_from="chest", has_flare=True),
+        tee=TeeProgram(("hip", -0.05), ("ankle", 0.02), hang=0.9, hang_from="chest", has_flare=True,
+                       sleeve_taper=0.5),
     ),
     CategorySpec(
         "top", 3, "upper",
-        LayoutDims("tee", torso_rows=40, yoke_rows=16, torso_cols=44, sleeve_cols=30, neck_cols=16),
+        LayoutDims("tee", torso_rows=40, yoke_rows=16, torso_cols=44, sleeve_cols=30, neck_cols=16, collar_rows=6),
         ("neck", "hem", "left_cuff", "right_cuff"),
         (
             _p("length", 0.0, 1.0, 0.6, "frac", "hem height: 0 = cropped (just above the natural waist) ... 1 = tunic (12 cm below the hips)"),
             _p("ease", 0.01, 0.06, 0.025, "m", "looseness of the body: fitted ... oversized [m]"),
             _p("sleeve_length", 0.06, 1.0, 0.35, "frac", "sleeve length as a fraction of shoulder-to-wrist: cap ... long"),
-            _p("sleeve_width", 0.0, 1.0, 0.3, "frac", _SLEEVE_W),
+            _p("sleeve_width", 0.0, 1.0, 0.1, "frac", _SLEEVE_W),
             _p("neck_depth", 0.0, 0.14, 0.04, "m", _NECK_D),
             _p("neck_width", 0.0, 0.06, 0.01, "m", _NECK_W),
+            _p("collar_height", 0.01, 0.08, 0.01, "m", _COLLAR_H),
+            _p("collar_fold", 0.0, 1.0, 0.0, "frac", _COLLAR_F),
         ),
         companion="pant", registration="base",
         tee=TeeProgram(("waist", 0.02), ("hip", -0.12), hang=0.7, hang_from="chest", has_flare=False),
@@ -200,10 +220,10 @@ _SPECS: tuple[CategorySpec, ...] = (
         LayoutDims("trousers", leg_rows=72, band_rows=18, leg_cols=22, gap_cols=4),
         ("waist", "left_leg", "right_leg"),
         (
-            _p("leg_length", 0.0, 1.0, 1.0, "frac", "0 = shorts (hem 6 cm below the crotch) ... 1 = full length (ankle)"),
+            _p("leg_length", 0.0, 1.0, 1.0, "frac", "0 = shorts (hem 6 cm below the crotch) ... 1 = full length (6 cm above the ankle joint)"),
             _p("rise", 0.0, 1.0, 0.5, "frac", _RISE),
-            _p("leg_width", 0.0, 1.0, 0.3, "frac", "leg ease: 0 = skinny (+5 mm) ... 1 = wide-leg (+8 cm)"),
-            _p("flare", 0.0, 1.0, 0.1, "frac", "extra widening below the knee: 0 = straight ... 1 = +8 cm bell-bottom"),
+            _p("leg_width", 0.0, 1.0, 0.05, "frac", "leg ease: 0 = skinny (+5 mm, following the calf) ... 1 = wide-leg (+8 cm, falling straight from the thigh)"),
+            _p("flare", 0.0, 1.0, 0.0, "frac", "extra widening below the knee: 0 = straight ... 1 = +8 cm bell-bottom"),
             _p("ease", 0.005, 0.04, 0.012, "m", "looseness at the waist and hips [m]"),
         ),
         companion="top", registration="stiff_end",

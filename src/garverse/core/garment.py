@@ -47,6 +47,8 @@ class GarmentTemplate:
         landmarks: name -> vertex index (e.g. ``"hem_front"``), for registration.
         grid: name -> (R, C) int64 vertex-index grids of the quad panels the garment program
             builds (rows along the garment, columns around it); used by the style space.
+        held: (K,) int64 vertices where the garment rests on the body, which simulations hold:
+            the waistband of skirts and trousers, the neckline seam of tops, coats and dresses.
     """
 
     category: Category
@@ -54,6 +56,7 @@ class GarmentTemplate:
     boundaries: tuple[BoundaryLoop, ...]
     landmarks: dict[str, int] = field(default_factory=dict)
     grid: dict[str, np.ndarray] = field(default_factory=dict)
+    held: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
     @property
     def boundary_names(self) -> tuple[str, ...]:

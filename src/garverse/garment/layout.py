@@ -38,6 +38,11 @@ class PanelLayout:
         name_loop: maps the lattice (r, c) coordinates of a boundary loop's vertices (K, 2) to its
             boundary name.
         boundary_order: canonical boundary order of the category.
+        is_held: predicate on a lattice vertex (r, c) (both panels): True where the garment rests on
+            the body and a simulation holds it (a waistband, the neckline seam on the shoulders).
+        front_cut: ``(c, r_top)``: the front panel is cut open along lattice column ``c`` from the
+            bottom row up to row ``r_top`` (an open-front coat): the vertices on the cut are split
+            into a left (+X, the cells with column >= c) and a right copy. None: no cut.
     """
 
     num_rows: int
@@ -46,6 +51,8 @@ class PanelLayout:
     is_open: Callable[[Edge], bool]
     name_loop: Callable[[np.ndarray], str]
     boundary_order: tuple[str, ...]
+    is_held: Callable[[int, int], bool] = lambda r, c: False
+    front_cut: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -59,6 +66,9 @@ class PanelTopology:
         vertex_lattice: (V, 3) int64 (side, r, c) of each vertex (side of its first appearance).
         is_seam: (V,) bool, vertex shared by both panels.
         boundaries: name -> ordered vertex loop, in ``boundary_order``.
+        cut_side: (V,) int8: +1 / -1 for the left / right copy of a vertex on the front cut, else 0
+            (``vertex_grid`` holds the left copies; the right copies share their lattice position).
+        held: (K,) int64 vertices the layout's ``is_held`` selects, ascending.
     """
 
     faces: np.ndarray
@@ -66,6 +76,8 @@ class PanelTopology:
     vertex_lattice: np.ndarray
     is_seam: np.ndarray
     boundaries: dict[str, np.ndarray] = field(default_factory=dict)
+    cut_side: np.ndarray | None = None
+    held: np.ndarray | None = None
 
     @property
     def num_vertices(self) -> int:
@@ -123,16 +135,36 @@ def build_topology(layout: PanelLayout) -> PanelTopology:
                     continue
                 grid[side, r, c] = len(lattice)
                 lattice.append((side, r, c))
+    # The front cut: the front vertices of column c_cut up to r_top get a right copy, used by the
+    # front cells left of the cut (column < c_cut, toward -X); the original is the left copy.
+    grid_right = grid[FRONT].copy()
+    num_plain = len(lattice)
+    if layout.front_cut is not None:
+        c_cut, r_top = layout.front_cut
+        for r in range(r_top + 1):
+            if grid[FRONT, r, c_cut] < 0 or sewn[r, c_cut]:
+                raise ValueError(f"front cut at ({r}, {c_cut}) is not an unsewn front vertex")
+            grid_right[r, c_cut] = len(lattice)
+            lattice.append((FRONT, r, c_cut))
     vertex_lattice = np.asarray(lattice, dtype=np.int64)
     is_seam = np.zeros(len(lattice), dtype=bool)
     is_seam[grid[FRONT][sewn & present]] = True
+    cut_side = np.zeros(len(lattice), dtype=np.int8)
+    if layout.front_cut is not None:
+        cut_side[num_plain:] = -1
+        cut_side[grid[FRONT, :layout.front_cut[1] + 1, layout.front_cut[0]]] = 1
 
     faces = []
     rs, cs = np.nonzero(mask)
     for side in (FRONT, BACK):
         g = grid[side]
-        a, b = g[rs, cs], g[rs, cs + 1]
-        d, e = g[rs + 1, cs + 1], g[rs + 1, cs]
+        if side == FRONT and layout.front_cut is not None:
+            left_of_cut = (cs < layout.front_cut[0])[:, None]
+            a, b = g[rs, cs], np.where(left_of_cut[:, 0], grid_right[rs, cs + 1], g[rs, cs + 1])
+            d, e = np.where(left_of_cut[:, 0], grid_right[rs + 1, cs + 1], g[rs + 1, cs + 1]), g[rs + 1, cs]
+        else:
+            a, b = g[rs, cs], g[rs, cs + 1]
+            d, e = g[rs + 1, cs + 1], g[rs + 1, cs]
         # Front faces outward (-Y) with (a, b, d) order since +c is +X and +r is +Z; back reversed.
         # Split each quad along the diagonal that keeps the triangulation symmetric about the
         # garment's mid column, so left/right halves mirror each other.
@@ -152,22 +184,28 @@ def build_topology(layout: PanelLayout) -> PanelTopology:
         name = layout.name_loop(vertex_lattice[loop][:, 1:])
         if name in named:
             raise RuntimeError(f"two boundary loops named {name!r}")
-        named[name] = _canonical_start(loop, vertex_lattice)
+        named[name] = _canonical_start(loop, vertex_lattice, cut_side)
     if set(named) != set(layout.boundary_order):
         raise RuntimeError(f"layout boundaries {sorted(named)} != expected {sorted(layout.boundary_order)}")
     ordered = {name: named[name] for name in layout.boundary_order}
-    return PanelTopology(faces_arr, grid, vertex_lattice, is_seam, ordered)
+    held = np.array([i for i, (_, r, c) in enumerate(vertex_lattice) if layout.is_held(int(r), int(c))], dtype=np.int64)
+    return PanelTopology(faces_arr, grid, vertex_lattice, is_seam, ordered, cut_side, held)
 
 
-def _canonical_start(loop: np.ndarray, vertex_lattice: np.ndarray) -> np.ndarray:
+def _canonical_start(loop: np.ndarray, vertex_lattice: np.ndarray, cut_side: np.ndarray) -> np.ndarray:
     """Rotate a loop to start at its front-panel vertex closest to the loop's middle column.
 
     Gives every boundary a reproducible first vertex ("front centre" for hems, waists and necks).
+    A loop that runs along a front cut (an open coat's hem, front edges and neckline) starts at the
+    bottom of the left front edge: the lowest left copy on the cut.
     """
     lat = vertex_lattice[loop]
     front = lat[:, 0] == FRONT
     cols = lat[:, 2].astype(np.float64)
     rows = lat[:, 1].astype(np.float64)
+    if (cut_side[loop] > 0).any():
+        score = rows + np.where(cut_side[loop] > 0, 0.0, 1e6)
+        return np.roll(loop, -int(np.argmin(score)))
     mid_c = 0.5 * (cols.min() + cols.max())
     mid_r = 0.5 * (rows.min() + rows.max())
     score = np.abs(cols - mid_c) + np.abs(rows - mid_r) + np.where(front, 0.0, 1e6)

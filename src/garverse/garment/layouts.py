@@ -33,7 +33,7 @@ def make_layout(category: Category) -> PanelLayout:
         def name_loop(rc: np.ndarray) -> str:
             return "waist" if rc[:, 0].mean() > rows / 2 else "hem"
 
-        return PanelLayout(rows, cols, mask, is_open, name_loop, order)
+        return PanelLayout(rows, cols, mask, is_open, name_loop, order, is_held=lambda r, c: r == rows)
 
     if dims.kind == "trousers":
         leg, band, lc, gap = dims.leg_rows, dims.band_rows, dims.leg_cols, dims.gap_cols
@@ -50,19 +50,23 @@ def make_layout(category: Category) -> PanelLayout:
                 return "waist"
             return "left_leg" if rc[:, 1].mean() > cols / 2 else "right_leg"  # +c is +X = left
 
-        return PanelLayout(rows, cols, mask, is_open, name_loop, order)
+        return PanelLayout(rows, cols, mask, is_open, name_loop, order, is_held=lambda r, c: r == rows)
 
     tr, yr, tc, sc, nc = dims.torso_rows, dims.yoke_rows, dims.torso_cols, dims.sleeve_cols, dims.neck_cols
-    rows, cols = tr + yr, tc + 2 * sc
+    body_rows, cr = tr + yr, dims.collar_rows
+    rows, cols = body_rows + cr, tc + 2 * sc
     mask = np.zeros((rows, cols), dtype=bool)
     mask[:tr, sc:sc + tc] = True
-    mask[tr:, :] = True
+    mask[tr:body_rows, :] = True
     neck0, neck1 = sc + (tc - nc) // 2, sc + (tc + nc) // 2
+    mask[body_rows:, neck0:neck1] = True  # the collar band (no rows when collar_rows is 0)
 
     def is_open(e: Edge) -> bool:
         (r0, c0), (r1, c1) = e
         if _horizontal(e):
             return r0 == 0 or (r0 == rows and neck0 <= c0 and c1 <= neck1)
+        if r0 >= body_rows:
+            return False  # the collar's ends are sewn: a band around the neck
         return c0 == 0 or c0 == cols  # cuffs
 
     # The sleeve ends' names (cuffs, or a dress's arm openings) are the spec's left_/right_ loops.
@@ -72,6 +76,12 @@ def make_layout(category: Category) -> PanelLayout:
         r_mean, c_mean = rc[:, 0].mean(), rc[:, 1].mean()
         if np.all(rc[:, 1] == 0) or np.all(rc[:, 1] == cols):
             return sleeve_end["left" if c_mean > cols / 2 else "right"]
+        if rc[:, 0].min() == 0 and rc[:, 0].max() == rows:
+            return "opening"  # hem, front edges and neckline in one loop (a front opening)
         return "neck" if r_mean > rows / 2 else "hem"
 
-    return PanelLayout(rows, cols, mask, is_open, name_loop, order)
+    def is_held(r: int, c: int) -> bool:
+        return r == body_rows and neck0 <= c <= neck1
+
+    cut = (sc + tc // 2, rows) if dims.front_opening else None
+    return PanelLayout(rows, cols, mask, is_open, name_loop, order, is_held=is_held, front_cut=cut)

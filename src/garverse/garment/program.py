@@ -78,7 +78,7 @@ def _torso_sections(m: BodyMeasurements, z: np.ndarray, ease: float, z_hang: flo
 
 
 def _limb_ring(limb: Limb, t: np.ndarray, psi: np.ndarray, side: np.ndarray, ease: np.ndarray,
-               hang: float = 0.0) -> np.ndarray:
+               hang: float | np.ndarray = 0.0) -> np.ndarray:
     """Points on ellipses around the limb axis at arc lengths t, angle psi in [-pi/2, pi/2]:
     psi = +pi/2 is the top/outer seam line, -pi/2 the under/inner seam; front half toward -Y.
     ``hang`` in [0, 1] blends the limb's half-widths toward their running maximum from the root, so
@@ -87,10 +87,11 @@ def _limb_ring(limb: Limb, t: np.ndarray, psi: np.ndarray, side: np.ndarray, eas
     d = limb.direction(t)
     e_side, e_front = section_frame(d)
     hw = limb.half_widths(t)
-    if hang > 0:
+    hang = np.broadcast_to(np.asarray(hang, dtype=np.float64), t.shape)
+    if (hang > 0).any():
         order = np.argsort(t)
         straight = np.maximum.accumulate(hw[order], axis=0)
-        hw_sorted = hw[order] + hang * (straight - hw[order])
+        hw_sorted = hw[order] + hang[order][:, None] * (straight - hw[order])
         hw = np.empty_like(hw)
         hw[order] = hw_sorted
     hw = hw + ease[:, None]
@@ -109,13 +110,99 @@ def _height(m: BodyMeasurements, anchor: tuple[str, float]) -> float:
     return getattr(m, f"z_{anchor[0]}") + anchor[1]
 
 
+#: Gap between two layers of cloth the program puts on top of each other (overlapping fronts, a
+#: folded collar) [m]: more than the simulator's self-contact thickness (Style3D: 2 x 3 mm), or its
+#: first step pushes the layers apart violently (measured: an 8 cm overlap 1.6 mm apart diverged).
+LAYER_GAP_M = 0.008
+
+
+def separate_layers(vertices: np.ndarray, faces: np.ndarray, outer: np.ndarray, inner: np.ndarray,
+                    gap: float = LAYER_GAP_M, rounds: int = 3) -> np.ndarray:
+    """Move the ``outer`` vertices out along the ``inner`` layer's normals until each is at least
+    ``gap`` above it (where it lies over it: its nearest inner vertex within 3 gaps, measured along
+    that vertex's outward normal). A projection onto the inner layer's offset surface, so the push
+    varies continuously; a few rounds settle it where the inner layer curves."""
+    from scipy.spatial import cKDTree
+
+    from garverse.geometry.normals import vertex_normals
+
+    v = np.array(vertices, dtype=np.float64)
+    normals = vertex_normals(v, faces)[inner]
+    tree = cKDTree(v[inner])
+    for _ in range(rounds):
+        dist, j = tree.query(v[outer])
+        height = np.einsum("ij,ij->i", v[outer] - v[inner][j], normals[j])
+        push = np.clip(gap - height, 0.0, None) * (dist < 3.0 * gap)
+        if not push.any():
+            break
+        v[outer] += push[:, None] * normals[j]
+    return v
+
+
+def _front_halves(topo: PanelTopology, side: np.ndarray, c: np.ndarray, c_mid: float) -> tuple[np.ndarray, np.ndarray]:
+    """(left, right) masks of the front panel's halves of a front opening (the cut's copies go with
+    their half); both all-False for a garment without one."""
+    if topo.cut_side is None or not (topo.cut_side != 0).any():
+        z = np.zeros(len(side), dtype=bool)
+        return z, z
+    cut = topo.cut_side
+    front = side == FRONT
+    return front & ((c > c_mid) | (cut > 0)), front & ((c < c_mid) | (cut < 0))
+
+
+def _open_front_angle(phi: np.ndarray, left: np.ndarray, right: np.ndarray, delta: np.ndarray,
+                      centre: float, quarter: float) -> np.ndarray:
+    """Remap angles of the two front halves so that each edge sits ``delta`` past the front centre
+    ``centre`` (``delta`` > 0: the fronts overlap; < 0: a gap between them), keeping the side seams
+    (``centre`` +- ``quarter``) in place. Angles increase toward the left half."""
+    out = phi.copy()
+    span = (quarter + delta) / quarter
+    out[left] = centre + quarter - (centre + quarter - phi[left]) * span[left]
+    out[right] = centre - quarter + (phi[right] - centre + quarter) * span[right]
+    return out
+
+
+def _collar(pos: np.ndarray, topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: dict,
+            neck_centre_y: float) -> np.ndarray:
+    """Positions of the collar band's rows above the neckline row (already placed in ``pos``).
+
+    The band rises from the neckline as a stand of height ``L (1 - 0.55 fold)`` leaning toward the
+    neck, then (``fold`` > 0) falls back down and outward over it, a layer gap away:
+    ``collar_fold`` 0 is a stand collar, 1 a shirt collar whose fall (55 % of the band) covers its
+    stand; ``collar_height`` L is the band's whole width (a 1 cm binding when there is no collar)."""
+    lat = topo.vertex_lattice
+    body_rows, cr = dims.torso_rows + dims.yoke_rows, dims.collar_rows
+    cut = topo.cut_side if topo.cut_side is not None else np.zeros(len(lat), np.int8)
+    index = {(int(a), int(b), int(k), int(q)): i for i, ((a, b, k), q) in enumerate(zip(lat, cut))}
+    length, fold = s.get("collar_height", 0.01), s.get("collar_fold", 0.0)
+    stand = length * (1.0 - 0.55 * fold)
+    up = np.array([0.0, 0.0, 1.0])
+    out = pos.copy()
+    for i in np.flatnonzero(lat[:, 1] > body_rows):
+        side_i, r_i, c_i = (int(x) for x in lat[i])
+        base = pos[index[(side_i, body_rows, c_i, int(cut[i]))]]
+        o = np.array([base[0], base[1] - neck_centre_y, 0.0])
+        o /= max(np.linalg.norm(o), 1e-9)
+        lean = up - 0.15 * o
+        lean /= np.linalg.norm(lean)
+        u = length * (r_i - body_rows) / cr
+        if u <= stand:
+            out[i] = base + u * lean
+        else:
+            fall = u - stand
+            out[i] = base + stand * lean + fall * (0.6 * o - 0.8 * up) + min(1.0, fall / 0.01) * LAYER_GAP_M * o
+    return out
+
+
 def _tee_targets(topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: dict, prog: TeeProgram):
     lat = topo.vertex_lattice
     side, r, c = lat[:, 0], lat[:, 1].astype(float), lat[:, 2].astype(float)
     tr, yr, tc, sc, nc = dims.torso_rows, dims.yoke_rows, dims.torso_cols, dims.sleeve_cols, dims.neck_cols
-    rows = tr + yr
+    rows = tr + yr  # the neckline row (the collar band, if any, stands above it)
     pos = np.zeros((len(lat), 3))
     fixed = np.zeros(len(lat), dtype=bool)
+    left, right = _front_halves(topo, side, c, sc + tc / 2)
+    overlap = s.get("front_overlap", 0.0)
 
     z_short, z_long = _height(m, prog.hem_short), _height(m, prog.hem_long)
     z_hem = z_short + s["length"] * (z_long - z_short)
@@ -134,6 +221,11 @@ def _tee_targets(topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: 
     w = np.maximum(hang, np.clip((m.z_hip + 0.02 - z) / 0.1, 0.0, 1.0))[:, None]
     sec = sec_fit + w * (sec_hang - sec_fit)
     phi = np.pi * ((c[torso] - sc) / tc - 0.5)
+    if left.any():
+        # An open front: each front's edge ends overlap / 2 (arc length) past the centre line (the
+        # left front is moved over the right one at the end, :func:`separate_layers`).
+        delta = 0.5 * overlap / sec[:, 2]
+        phi = _open_front_angle(phi, left[torso], right[torso], delta, 0.0, np.pi / 2)
     x, y = _ellipse(sec[:, 0], sec[:, 1], sec[:, 2], sec[:, 3], phi, side[torso])
     pos[torso] = np.stack([x, y, z], axis=1)
     fixed[torso] = True
@@ -142,10 +234,12 @@ def _tee_targets(topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: 
     sleeve_len = max(s["sleeve_length"] * m.arm_L.length, 0.015)
     sleeve_ease = np.float64(0.008 + 0.045 * s["sleeve_width"]) + 0.3 * ease
     for limb, cols_from_armhole in ((m.arm_L, c - (sc + tc)), (m.arm_R, sc - c)):
-        sel = (cols_from_armhole >= 0) & (r >= tr)
+        sel = (cols_from_armhole >= 0) & (r >= tr) & (r <= rows)
         t = sleeve_len * cols_from_armhole[sel] / sc
         psi = _arm_top_sign(limb) * np.pi * ((r[sel] - tr) / yr - 0.5)
-        pos[sel] = _limb_ring(limb, t, psi, side[sel], np.full(sel.sum(), sleeve_ease), hang=s["sleeve_width"])
+        # A tapered sleeve keeps its width at the armhole and narrows toward the cuff.
+        keep = 1.0 - prog.sleeve_taper * cols_from_armhole[sel] / sc
+        pos[sel] = _limb_ring(limb, t, psi, side[sel], sleeve_ease * keep, hang=s["sleeve_width"] * keep)
         fixed[sel] = True
 
     # Shoulder line and neckline (top row of the yoke).
@@ -167,20 +261,28 @@ def _tee_targets(topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: 
         fixed[sel] = True
     neck = top & (c > neck0) & (c < neck1)
     theta = np.pi * (c[neck] - neck0) / (neck1 - neck0)
+    if left.any():
+        delta_n = np.full(neck.sum(), 0.5 * overlap / w_neck)
+        theta = _open_front_angle(theta, left[neck], right[neck], delta_n, np.pi / 2, np.pi / 2)
     depth = np.where(side[neck] == FRONT, s["neck_depth"] + 0.005, 0.015)
     xn = -w_neck * np.cos(theta)
-    zn = z_nb - depth * np.sin(theta)
+    zn = z_nb - depth * np.sin(np.clip(theta, 0.0, np.pi))
     secn = m.section(zn)
     half_depth = secn[:, 3] * np.sqrt(np.clip(1.0 - ((xn - secn[:, 0]) / (secn[:, 2] + 1e-6)) ** 2, 0.0, 1.0))
     yn = secn[:, 1] + np.where(side[neck] == FRONT, -1.0, 1.0) * (half_depth + 0.5 * ease + CLEARANCE_M)
     pos[neck] = np.stack([xn, yn, zn], axis=1)
     fixed[neck] = True
+    if dims.collar_rows:
+        collar = r > rows
+        pos[collar] = _collar(pos, topo, dims, m, s, float(sec_nb[1]))[collar]
+        fixed[collar] = True
 
     # Free junctions: the yoke, the top of the side seams, the sleeve columns next to the armhole.
     yoke = (r > tr) & (r < rows) & (c > sc) & (c < sc + tc)
-    near_side = (r > tr - 4) & ((np.abs(c - sc) <= 4) | (np.abs(c - (sc + tc)) <= 4)) & (c >= sc) & (c <= sc + tc)
+    near_side = (r > tr - 4) & (r <= rows) & ((np.abs(c - sc) <= 4) | (np.abs(c - (sc + tc)) <= 4)) \
+        & (c >= sc) & (c <= sc + tc)
     fixed[yoke | near_side] = False
-    armhole_cols = (r >= tr) & ((c == sc) | (c == sc + tc))
+    armhole_cols = (r >= tr) & (r <= rows) & ((c == sc) | (c == sc + tc))
     fixed[armhole_cols] = True
     return pos, fixed
 
@@ -222,12 +324,13 @@ def _trousers_targets(topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements
     ):
         # Arc length of the crotch height along this leg's axis.
         t_crotch = float(np.interp(-z_crotch, -limb.points[:, 2], limb.lengths))
-        t_hem = t_crotch + 0.06 + s["leg_length"] * (limb.length - 0.01 - t_crotch - 0.06)
+        # Full length ends 6 cm above the ankle joint: below it the leg's section takes in the heel.
+        t_hem = t_crotch + 0.06 + s["leg_length"] * (limb.length - 0.06 - t_crotch - 0.06)
         t = t_hem + (t_crotch - t_hem) * r[lsel] / leg
         t_knee = float(limb.lengths[1])
         bell = 0.08 * s["flare"] * np.clip((t - t_knee) / max(limb.length - t_knee, 1e-3), 0.0, 1.0)
         psi = np.pi * (u[lsel] - 0.5)
-        p = _limb_ring(limb, t, psi, side[lsel], leg_ease_base + bell, hang=0.3 + 0.7 * s["leg_width"])
+        p = _limb_ring(limb, t, psi, side[lsel], leg_ease_base + bell, hang=s["leg_width"])
         # The two legs must not cross the midline (that would make the legs intersect).
         p[:, 0] = inner_sign * np.maximum(inner_sign * p[:, 0], 0.006)
         pos[lsel] = p
@@ -286,5 +389,13 @@ def run_program(topo: PanelTopology, category: str, style: dict[str, float], m: 
     else:
         pos, fixed = _tee_targets(topo, dims, m, style, spec.tee)
     pos = biharmonic_fill(topo.faces, pos, fixed)
-    pos = enforce_clearance(pos, topo.faces, body_vertices, body_faces, CLEARANCE_M)
+    # The front edges of an opening are not smoothed (pushed out only): the uniform Laplacian would
+    # pull each edge into its own panel and open a gap where the fronts should meet.
+    on_cut = np.flatnonzero(topo.cut_side) if topo.cut_side is not None and topo.cut_side.any() else None
+    pos = enforce_clearance(pos, topo.faces, body_vertices, body_faces, CLEARANCE_M, pinned=on_cut)
+    if on_cut is not None:
+        # Overlapping (or edge-to-edge) fronts: the left front lies over the right one.
+        lat = topo.vertex_lattice
+        left, right = _front_halves(topo, lat[:, 0], lat[:, 2].astype(float), dims.sleeve_cols + dims.torso_cols / 2)
+        pos = separate_layers(pos, topo.faces, np.flatnonzero(left), np.flatnonzero(right))
     return ProgramResult(pos, ~fixed)

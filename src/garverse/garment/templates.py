@@ -29,8 +29,9 @@ from garverse.io.atomic import atomic_path, write_json
 logger = logging.getLogger(__name__)
 
 #: Bumped whenever the garment programs or layouts change the templates (2: continuous collision
-#: push-out and a float64 body, so the build is the same on every CPU).
-TEMPLATE_VERSION = 2
+#: push-out and a float64 body, so the build is the same on every CPU; 3: collar bands on tops and
+#: coats, the coat's front opening, held vertices, ordinary default openings).
+TEMPLATE_VERSION = 3
 #: Edge rings around each boundary that form its boundary strip (paper §4.4).
 STRIP_RINGS = 3
 
@@ -63,7 +64,8 @@ def assemble_template(category: Category, vertices: np.ndarray) -> GarmentTempla
         for name, loop in topo.boundaries.items()
     )
     grid = {"front": topo.vertex_grid[0], "back": topo.vertex_grid[1]}
-    return GarmentTemplate(category, TriMesh(vertices, topo.faces), bounds, _landmarks(topo.boundaries), grid)
+    return GarmentTemplate(category, TriMesh(vertices, topo.faces), bounds, _landmarks(topo.boundaries), grid,
+                           topo.held)
 
 
 def build_template(category: str) -> GarmentTemplate:
@@ -106,6 +108,7 @@ def save_template(template: GarmentTemplate, directory: Path | None = None) -> N
         "layout": category_spec(cat).layout.__dict__,
         "style": space.describe(),
         "num_seam_vertices": int(topo.is_seam.sum()),
+        "num_held_vertices": int(len(topo.held)),
     }
     write_json(directory / f"{cat}.json", meta)
 

@@ -56,8 +56,9 @@ def read_record(root: Path, database: str, category: str, index: int) -> dict:
 
 
 def _pinned(category: str) -> np.ndarray:
-    """The first boundary (waist or neck) is held: an elastic waistband / a collar on the shoulders."""
-    return get_template(category).boundaries[0].vertex_indices
+    """Held where the garment rests on the body: an elastic waistband / the neckline seam on the
+    shoulders (the template's ``held`` vertices)."""
+    return get_template(category).held
 
 
 def _provenance(ss: np.random.SeedSequence, t0: float, **extra) -> dict:
