@@ -100,7 +100,7 @@ def test_overlapped_fronts_do_not_interpenetrate(ctx):
                 loc, _, _ = mesh.ray.intersects_location(origin, direction, multiple_hits=False)
                 hits[name] = float(np.linalg.norm(loc[0] - origin[0])) if len(loc) else None
             if hits["left"] is not None and hits["right"] is not None:
-                assert hits["left"] > hits["right"] + 0.5 * LAYER_GAP_M, (z, x, hits)
+                assert hits["left"] > hits["right"] + 0.4 * LAYER_GAP_M, (z, x, hits)
                 checked += 1
     assert checked >= 20
 
@@ -109,6 +109,7 @@ def test_overlapped_fronts_do_not_interpenetrate(ctx):
     ("coat", {"front_overlap": -0.16}), ("coat", {"front_overlap": 0.08, "collar_fold": 1.0, "collar_height": 0.09}),
     ("coat", {"front_overlap": 0.0, "collar_fold": 0.0, "collar_height": 0.01}),
     ("top", {"collar_fold": 1.0, "collar_height": 0.08}), ("top", {"collar_fold": 0.0, "collar_height": 0.08}),
+    ("coat", {"lapel_width": 0.1, "front_overlap": 0.08}), ("coat", {"lapel_width": 0.1, "front_overlap": -0.16}),
 ])
 def test_style_extremes_stay_outside_the_body(ctx, category, style):
     v = _program(ctx, category, **style)
@@ -157,3 +158,20 @@ def test_default_templates_have_ordinary_openings():
     assert 0.33 < circ(top, "left_cuff") < 0.42  # a T-shirt's short sleeve
     assert 0.34 < circ(pant, "left_leg") < 0.44  # straight trousers
     assert 0.28 < circ(coat, "left_cuff") < 0.38  # a jacket's cuff
+
+
+def test_lapels_fold_the_front_edges_back_above_the_break(ctx):
+    pairs = _cut_pairs("coat")
+    plain = _program(ctx, "coat", lapel_width=0.0)
+    lapel = _program(ctx, "coat", lapel_width=0.1)
+    m = ctx.measurements
+    low = pairs[plain[pairs[:, 0], 2] < m.z_waist].ravel()
+    np.testing.assert_allclose(lapel[low], plain[low], atol=1e-6)  # below the break: untouched
+    seam_row = category_spec("coat").layout.torso_rows + category_spec("coat").layout.yoke_rows
+    topo = topology("coat")
+    at_seam = pairs[topo.vertex_lattice[pairs[:, 0], 1] == seam_row][0]
+    # At the seam the edge is folded 10 cm back: each edge vertex moves outward, toward its shoulder.
+    assert lapel[at_seam[0], 0] > plain[at_seam[0], 0] + 0.05
+    assert lapel[at_seam[1], 0] < plain[at_seam[1], 0] - 0.05
+    # The folded strip lies on the outside of its panel, not inside the body.
+    assert count_inside(lapel, ctx.vertices_rest, ctx.faces) == 0

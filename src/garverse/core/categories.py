@@ -145,7 +145,8 @@ _COLLAR_F = "0 = stand collar ... 1 = folded down over a stand of half its width
 #: Lattice sizes put every template in the 4k-12k vertex range with edge lengths of ~1-2.5 cm on
 #: the mean body. Defaults (the templates) are ordinary garments with ordinary openings: a T-shirt
 #: (short-sleeve opening 39 cm around), straight full-length trousers (leg openings 39 cm), a
-#: hip-length open jacket with a folded collar (cuffs 35 cm), an above-knee skirt, a sleeveless dress. Style ranges span real garments: mini to floor-length skirts and dresses, pencil
+#: hip-length jacket worn slightly open with lapels and a folded collar (cuffs 34 cm), an above-knee skirt,
+#: a sleeveless dress. Style ranges span real garments: mini to floor-length skirts and dresses, pencil
 #: to circle flare, sleeveless to long sleeves, shorts to full trousers, fitted to oversized coats.
 _SPECS: tuple[CategorySpec, ...] = (
     CategorySpec(
@@ -193,6 +194,9 @@ _SPECS: tuple[CategorySpec, ...] = (
                "< 0 open (a gap between the front edges), 0 edge to edge, > 0 buttoned with overlap"),
             _p("collar_height", 0.01, 0.09, 0.06, "m", _COLLAR_H),
             _p("collar_fold", 0.0, 1.0, 0.8, "frac", _COLLAR_F),
+            _p("lapel_width", 0.0, 0.1, 0.05, "m", "lapels: each front's edge folded back over it above the "
+               "break (a third of the way from the waist to the chest), this wide at the neckline seam [m]; "
+               "0 = none (with a folded collar: a notched lapel)"),
         ),
         companion="pant", registration="stiff_start",
         tee=TeeProgram(("hip", -0.05), ("ankle", 0.02), hang=0.9, hang_from="chest", has_flare=True,

@@ -117,17 +117,20 @@ LAYER_GAP_M = 0.008
 
 
 def separate_layers(vertices: np.ndarray, faces: np.ndarray, outer: np.ndarray, inner: np.ndarray,
-                    gap: float = LAYER_GAP_M, rounds: int = 3) -> np.ndarray:
+                    away: np.ndarray, gap: float = LAYER_GAP_M, rounds: int = 3) -> np.ndarray:
     """Move the ``outer`` vertices out along the ``inner`` layer's normals until each is at least
     ``gap`` above it (where it lies over it: its nearest inner vertex within 3 gaps, measured along
-    that vertex's outward normal). A projection onto the inner layer's offset surface, so the push
-    varies continuously; a few rounds settle it where the inner layer curves."""
+    that vertex's normal). ``away``: (len(inner), 3) directions away from the body at the inner
+    vertices; normals are turned to agree with them (a folded lapel's faces point inward). A
+    projection onto the inner layer's offset surface, so the push varies continuously; a few rounds
+    settle it where the inner layer curves."""
     from scipy.spatial import cKDTree
 
     from garverse.geometry.normals import vertex_normals
 
     v = np.array(vertices, dtype=np.float64)
     normals = vertex_normals(v, faces)[inner]
+    normals *= np.where(np.einsum("ij,ij->i", normals, away) < 0, -1.0, 1.0)[:, None]
     tree = cKDTree(v[inner])
     for _ in range(rounds):
         dist, j = tree.query(v[outer])
@@ -191,6 +194,50 @@ def _collar(pos: np.ndarray, topo: PanelTopology, dims: LayoutDims, m: BodyMeasu
         else:
             fall = u - stand
             out[i] = base + stand * lean + fall * (0.6 * o - 0.8 * up) + min(1.0, fall / 0.01) * LAYER_GAP_M * o
+    return out
+
+
+def _fold_lapels(pos: np.ndarray, topo: PanelTopology, dims: LayoutDims, m: BodyMeasurements, s: dict,
+                 normals: np.ndarray) -> np.ndarray:
+    """Fold each front's edge strip back over its panel above the break point (the lapels, revers).
+
+    On every lattice row of a front half between the break (a third of the way from the waist to
+    the chest) and the neckline seam, the vertices closer to the front edge than the lapel's width
+    ``w`` (along the row, growing linearly from 0 at the break to ``lapel_width`` at the seam) are
+    reflected about the fold line at ``w``: the vertex at arc distance ``d`` from the edge goes to
+    the row's point at ``2 w - d``, a layer gap out along that point's normal (reached 2.5 cm from
+    the fold, smoothly, so the crease stays continuous). The collar band is rebuilt on the folded seam."""
+    width = s.get("lapel_width", 0.0)
+    lat = topo.vertex_lattice
+    side, r, c = lat[:, 0], lat[:, 1], lat[:, 2]
+    body_rows = dims.torso_rows + dims.yoke_rows
+    c_mid = dims.sleeve_cols + dims.torso_cols // 2
+    left, right = _front_halves(topo, side, c.astype(float), float(c_mid))
+    z_break = m.z_waist + (m.z_chest - m.z_waist) / 3.0
+    out = pos.copy()
+    for half, step in ((left, 1), (right, -1)):
+        edge_rows = {int(rr): i for i, rr in zip(np.flatnonzero(half & (topo.cut_side != 0)), r[half & (topo.cut_side != 0)])}
+        z_top = pos[edge_rows[body_rows], 2]
+        for row in range(body_rows + 1):
+            sel = np.flatnonzero(half & (r == row) & (topo.cut_side == 0))
+            if row not in edge_rows or not len(sel):
+                continue
+            idx = np.concatenate([[edge_rows[row]], sel[np.argsort(step * (c[sel] - c_mid))]])
+            w = width * np.clip((pos[idx[0], 2] - z_break) / max(z_top - z_break, 1e-6), 0.0, 1.0)
+            if w <= 1e-4:
+                continue
+            p = pos[idx]
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+            fold = arc < w
+            if arc[-1] <= 2 * w:
+                continue  # a row too short to fold (never at these sizes)
+            target = 2 * w - arc[fold]
+            q = np.stack([np.interp(target, arc, p[:, k]) for k in range(3)], axis=1)
+            n = np.stack([np.interp(target, arc, normals[idx, k]) for k in range(3)], axis=1)
+            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
+            ramp = np.clip((w - arc[fold]) / 0.025, 0.0, 1.0)
+            lift = LAYER_GAP_M * ramp * ramp * (3.0 - 2.0 * ramp)  # smoothstep: a soft crease
+            out[idx[fold]] = q + lift[:, None] * n
     return out
 
 
@@ -393,9 +440,20 @@ def run_program(topo: PanelTopology, category: str, style: dict[str, float], m: 
     # pull each edge into its own panel and open a gap where the fronts should meet.
     on_cut = np.flatnonzero(topo.cut_side) if topo.cut_side is not None and topo.cut_side.any() else None
     pos = enforce_clearance(pos, topo.faces, body_vertices, body_faces, CLEARANCE_M, pinned=on_cut)
+    if on_cut is not None and style.get("lapel_width", 0.0) > 0:
+        from garverse.geometry.collision import push_out_of_body
+        from garverse.geometry.normals import vertex_normals
+
+        pos = _fold_lapels(pos, topo, dims, m, style, vertex_normals(pos, topo.faces))
+        collar = topo.vertex_lattice[:, 1] > dims.torso_rows + dims.yoke_rows
+        z_nb = m.z_neck_base - 0.01
+        pos[collar] = _collar(pos, topo, dims, m, style, float(m.section(np.array([z_nb]))[0, 1]))[collar]
+        pos = push_out_of_body(pos, body_vertices, body_faces, CLEARANCE_M, max_rounds=1, clearance=CLEARANCE_M)
     if on_cut is not None:
         # Overlapping (or edge-to-edge) fronts: the left front lies over the right one.
         lat = topo.vertex_lattice
         left, right = _front_halves(topo, lat[:, 0], lat[:, 2].astype(float), dims.sleeve_cols + dims.torso_cols / 2)
-        pos = separate_layers(pos, topo.faces, np.flatnonzero(left), np.flatnonzero(right))
+        inner = np.flatnonzero(right)
+        away = pos[inner] - np.concatenate([m.section(pos[inner, 2])[:, :2], pos[inner, 2:]], axis=1)
+        pos = separate_layers(pos, topo.faces, np.flatnonzero(left), inner, away)
     return ProgramResult(pos, ~fixed)
