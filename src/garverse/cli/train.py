@@ -11,10 +11,12 @@ import shlex
 COARSE_PRESET_NAMES = ("smoke", "ship")
 #: Presets of ``garverse train parser`` (``garverse.train.parser.PARSER_PRESETS``).
 PARSER_PRESET_NAMES = ("smoke", "ship")
+#: Presets of ``garverse train normals`` (``garverse.train.normals.NORMAL_PRESETS``).
+NORMAL_PRESET_NAMES = ("smoke", "ship")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("train", help="train a learned model (coarse estimator, garment parser)",
+    p = subparsers.add_parser("train", help="train a learned model (coarse estimator, garment parser, normal estimator)",
                               description=__doc__.splitlines()[0])
     models = p.add_subparsers(dest="model", required=True)
     c = models.add_parser(
@@ -39,6 +41,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--init", default=None, help="start from this parser checkpoint's weights (fine-tuning)")
     g.add_argument("--lr", type=float, default=None, help="Adam base learning rate (overrides the preset)")
     g.set_defaults(run=run_parser)
+    n = models.add_parser(
+        "normals", help="the garment normal estimator: image crop -> front and back garment normal maps",
+        description="Train the garment normal estimator on the train split of a synthesis's render views and "
+                    "validate it on the test split. Writes DIR/normal_estimator.safetensors, DIR/loss_curve.png, "
+                    "DIR/resume.safetensors and DIR/manifest.json (docs/training.md).")
+    n.add_argument("--data", required=True, help="synthesis directory (garverse synth --out), with renders")
+    _add_run_arguments(n, NORMAL_PRESET_NAMES, "smoke: a few steps of a tiny network (checks); ship: the run to ship")
+    n.set_defaults(run=run_normals)
     return p
 
 
@@ -106,3 +116,15 @@ def run_parser(args: argparse.Namespace) -> int:
     configure_threads(config.train.compute.num_threads)
     return _report(train_parser(args.data, args.out, config, command=_command(args), resume=args.resume,
                                 synthetic=args.synthetic, init=args.init))
+
+
+def run_normals(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from garverse.core.compute import configure_threads
+    from garverse.train.normals import NORMAL_PRESETS, train_normals
+
+    config = NORMAL_PRESETS[args.preset]
+    config = dataclasses.replace(config, train=_with_overrides(config.train, args))
+    configure_threads(config.train.compute.num_threads)
+    return _report(train_normals(args.data, args.out, config, command=_command(args), resume=args.resume))

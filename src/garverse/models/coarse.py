@@ -200,21 +200,29 @@ def coarse_source(rgb: np.ndarray, mask_visible: np.ndarray, mask_amodal: np.nda
     keeps sources instead of whole views (``reach`` covers its box jitter).
     """
     _check_input(rgb, mask_visible, mask_amodal)
+    return window_source(lambda src: np.concatenate(
+        [np.moveaxis(rgb[src], -1, 0) * np.float32(2.0 / 255.0) - 1.0, mask_visible[src][None], mask_amodal[src][None]]),
+        NUM_INPUT_CHANNELS, rgb.shape[:2], box, size, reach)
+
+
+def window_source(read, num_channels: int, image_hw: tuple[int, int], box: CropBox, size: int,
+                  reach: float = 1.0) -> CoarseSource:
+    """The window of an image that holds ``box`` scaled by ``reach`` (plus the bilinear footprint),
+    pooled by :func:`pool_factor` ``(box, size)``; ``read(slices)`` returns the (C, h, w) float32
+    channels of the image region ``slices`` (rows, columns); outside the image they are 0. Any
+    per-pixel maps of a view (the estimator's input, or a target such as normal maps) cropped
+    through this and :func:`sample_source` with the same box line up pixel for pixel."""
     f = pool_factor(box, size)
     cx, cy = box.centre
     half = 0.5 * box.side * reach
     px0, py0 = math.floor((cx - half) / f) - 1, math.floor((cy - half) / f) - 1
     px1, py1 = math.ceil((cx + half) / f) + 1, math.ceil((cy + half) / f) + 1
     x0, y0, x1, y1 = px0 * f, py0 * f, px1 * f, py1 * f  # the window, original pixels
-    h, w = rgb.shape[:2]
-    window = np.zeros((NUM_INPUT_CHANNELS, y1 - y0, x1 - x0), dtype=np.float32)
+    h, w = image_hw
+    window = np.zeros((num_channels, y1 - y0, x1 - x0), dtype=np.float32)
     sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
     if sx1 > sx0 and sy1 > sy0:
-        dst = np.s_[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0]
-        src = np.s_[sy0:sy1, sx0:sx1]
-        window[(slice(0, 3),) + dst] = np.moveaxis(rgb[src], -1, 0) * np.float32(2.0 / 255.0) - 1.0
-        window[(3,) + dst] = mask_visible[src]
-        window[(4,) + dst] = mask_amodal[src]
+        window[(slice(None), slice(sy0 - y0, sy1 - y0), slice(sx0 - x0, sx1 - x0))] = read(np.s_[sy0:sy1, sx0:sx1])
     channels = torch.from_numpy(window)
     if f > 1:
         channels = F.avg_pool2d(channels[None], f)[0]
@@ -222,7 +230,7 @@ def coarse_source(rgb: np.ndarray, mask_visible: np.ndarray, mask_amodal: np.nda
 
 
 def sample_source(source: CoarseSource, box: CropBox, size: int) -> torch.Tensor:
-    """(5, size, size) float32: the source bilinearly sampled at the ``size x size`` pixel centres
+    """(C, size, size) float32: the source bilinearly sampled at the ``size x size`` pixel centres
     of ``box`` (zero outside the source)."""
     f = source.factor
     _, h, w = source.channels.shape

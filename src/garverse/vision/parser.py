@@ -104,30 +104,34 @@ class InvertedResidual(nn.Module):
         return x + y if self.residual else y
 
 
-class GarmentParser(nn.Module):
-    """(B, 3, H, W) normalised RGB -> (B, num_classes, H, W) logits (module docstring)."""
+class MobileUNet(nn.Module):
+    """(B, in_channels, H, W) -> (B, out_channels, H, W): the parser's encoder-decoder (module
+    docstring), shared by the other dense predictors (``models.normals``). H and W multiples of 32."""
 
-    def __init__(self, config: ParserConfig = ParserConfig()):
+    def __init__(self, in_channels: int, out_channels: int, widths: Sequence[int], blocks: Sequence[int],
+                 expansion: int, decoder_width: int, coord_channels: bool):
         super().__init__()
-        self.config = config
-        w, e = config.widths, config.expansion
-        cin = 3 + (2 if config.coord_channels else 0)
+        w, e = tuple(widths), expansion
+        if len(w) != len(blocks) + 1:
+            raise ValueError("widths must have one entry more than blocks (the stem)")
+        self.coord_channels = coord_channels
+        cin = in_channels + (2 if coord_channels else 0)
         self.stem = _conv_bn(cin, w[0], 3, 2)
         self.stages = nn.ModuleList()
-        for i, n in enumerate(config.blocks):
-            blocks = [InvertedResidual(w[i], w[i + 1], 2, e)]
-            blocks += [InvertedResidual(w[i + 1], w[i + 1], 1, e) for _ in range(n - 1)]
-            self.stages.append(nn.Sequential(*blocks))
+        for i, n in enumerate(blocks):
+            stage = [InvertedResidual(w[i], w[i + 1], 2, e)]
+            stage += [InvertedResidual(w[i + 1], w[i + 1], 1, e) for _ in range(n - 1)]
+            self.stages.append(nn.Sequential(*stage))
         # context at stride 32: dilated depthwise blocks widen the receptive field over the whole crop
         self.context = nn.Sequential(InvertedResidual(w[-1], w[-1], 1, e, 2), InvertedResidual(w[-1], w[-1], 1, e, 4))
-        d = config.decoder_width
+        d = decoder_width
         self.lateral = nn.ModuleList([_conv_bn(c, d, 1) for c in w[1:]])
         self.fuse = nn.ModuleList([nn.Sequential(_conv_bn(d, d, 3, groups=d), _conv_bn(d, d, 1))
                                    for _ in w[1:-1]])
-        self.head = nn.Conv2d(d, config.num_classes, 1)
+        self.head = nn.Conv2d(d, out_channels, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.config.coord_channels:
+        if self.coord_channels:
             b, _, h, w_ = x.shape
             ys = torch.linspace(-1, 1, h, dtype=x.dtype, device=x.device).view(1, 1, h, 1).expand(b, 1, h, w_)
             xs = torch.linspace(-1, 1, w_, dtype=x.dtype, device=x.device).view(1, 1, 1, w_).expand(b, 1, h, w_)
@@ -143,6 +147,15 @@ class GarmentParser(nn.Module):
             y = F.interpolate(y, size=feats[i].shape[-2:], mode="bilinear", align_corners=False)
             y = self.fuse[i](y + self.lateral[i](feats[i]))
         return F.interpolate(self.head(y), size=x.shape[-2:], mode="bilinear", align_corners=False)
+
+
+class GarmentParser(MobileUNet):
+    """(B, 3, H, W) normalised RGB -> (B, num_classes, H, W) logits (module docstring)."""
+
+    def __init__(self, config: ParserConfig = ParserConfig()):
+        super().__init__(3, config.num_classes, config.widths, config.blocks, config.expansion,
+                         config.decoder_width, config.coord_channels)
+        self.config = config
 
 
 def normalise_rgb(rgb: np.ndarray) -> torch.Tensor:
