@@ -216,3 +216,31 @@ def test_preview_sheets(run_dir, tmp_path):
 
     paths = write_preview(run_dir[0], tmp_path, max_items=2, size=64)
     assert sorted(p.name for p in paths) == sorted(f"{db}_{CATEGORY}.png" for db in DATABASES)
+
+
+def test_blown_up_style_items_are_not_used(run_dir, tmp_path):
+    """A style item whose drape blew up (many edges stretched > 100 %) is kept but not used: the
+    PCA leaves it out and fine samples, detail and deformation pairs draw from the others."""
+    from garverse.io.mesh_io import write_mesh
+    from garverse.core.mesh import TriMesh
+
+    root, _ = run_dir
+    shutil.copytree(root / "style", tmp_path / "style")
+    config = dataclasses.replace(CONFIG, min_style=3)  # a third style item: a copy of the second
+    shutil.copytree(tmp_path / "style" / CATEGORY / "00001", tmp_path / "style" / CATEGORY / "00002")
+    n = config.count("style")
+    assert n == 3 and synth_items.usable_styles(config, tmp_path, CATEGORY) == list(range(n))
+    bad = tmp_path / "style" / CATEGORY / "00000"
+    g = read_mesh(bad / "garment.ply")
+    v = g.vertices.copy()
+    v[::2] *= 3.0  # every other vertex flung out: most edges stretched far beyond 100 %
+    write_mesh(bad / "garment.ply", TriMesh(v, g.faces))
+    rec = json.loads((bad / "item.json").read_text())
+    rec["sim"].pop("stretched_edge_fraction", None)  # as in items written before the field: measured
+    (bad / "item.json").write_text(json.dumps(rec))
+    assert synth_items.style_blow_up(tmp_path, CATEGORY, 0) > synth_items.BLOWN_UP_EDGE_FRACTION
+    assert synth_items.usable_styles(config, tmp_path, CATEGORY) == list(range(1, n))
+    from garverse.synth.runner import fit_pca_models
+
+    report = fit_pca_models(tmp_path, config)
+    assert report[CATEGORY]["blown_up_styles"] == [0] and report[CATEGORY]["num_garments"] == n - 1

@@ -53,6 +53,14 @@ class SimResult:
     stats: dict = field(default_factory=dict)
 
 
+def stretched_edge_fraction(vertices: np.ndarray, rest_vertices: np.ndarray, faces: np.ndarray,
+                            limit: float = 1.0) -> float:
+    """Fraction of the unique edges stretched or compressed by more than ``limit`` (1.0 = 100 %):
+    near 0 for a settled drape, several per cent where a simulation blew up."""
+    strain = np.abs(edge_strain(vertices, rest_vertices, faces))
+    return float(np.mean(strain > limit)) if len(strain) else 0.0
+
+
 def edge_strain(vertices: np.ndarray, rest_vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(E,) relative edge-length change l / l_rest - 1 over the unique edges of ``faces``."""
     e = unique_edges(faces)
@@ -82,6 +90,7 @@ def _finish(sim, rest_vertices, body_vertices, body_faces, config, t_start, stat
         max_speed_m_s=sim.max_speed() if finite else float("nan"),
         mean_stretch=float(strain.mean()),
         p99_stretch=float(np.percentile(strain, 99)) if len(strain) else 0.0,
+        stretched_edge_fraction=float(np.mean(strain > 1.0)) if len(strain) else 0.0,
         max_stretch_edge=worst.tolist(),
         is_finite=finite,
         solver=config.solver,

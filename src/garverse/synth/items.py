@@ -90,12 +90,43 @@ def make_style_item(config: SynthConfig, category: str, index: int, root: Path) 
 
 def _sim_stats(sim) -> dict:
     return {"num_frames": int(sim.num_frames), "wall_time_s": round(float(sim.wall_time_s), 3),
-            "max_stretch": float(sim.max_stretch), "num_inside_body": int(sim.num_inside_body)}
+            "max_stretch": float(sim.max_stretch), "num_inside_body": int(sim.num_inside_body),
+            "stretched_edge_fraction": float(sim.stats.get("stretched_edge_fraction", 0.0))}
 
 
 def load_style(root: Path, category: str, index: int) -> np.ndarray:
     """(V, 3) vertices of style item ``index`` (the draped garment), world metres."""
     return read_mesh(item_dir(root, "style", category, index) / STYLE_FILES.garment).vertices
+
+
+#: A drape that leaves more than this fraction of the garment's edges stretched or compressed by
+#: over 100 % blew up (measured on the train synthesis: a narrow-sleeved top's armpit exploded with
+#: 8 % of its edges, flying half a metre; the crumpled cap sleeves of sleeveless dresses reach 2.6 %
+#: and stay where they are). Such style items are kept on disk (the database is what was simulated)
+#: but not used: no PCA, no fine sample, no detail or deformation pair is made from them.
+BLOWN_UP_EDGE_FRACTION = 0.03
+
+
+def style_blow_up(root: Path, category: str, index: int) -> float:
+    """Stretched-edge fraction of style item ``index`` (its record's, or measured on its meshes for
+    items written before the record held it)."""
+    rec = read_record(root, "style", category, index)
+    frac = rec.get("sim", {}).get("stretched_edge_fraction")
+    if frac is None:
+        from garverse.sim.api import stretched_edge_fraction
+
+        d = item_dir(root, "style", category, index)
+        garment, program = read_mesh(d / STYLE_FILES.garment), read_mesh(d / STYLE_FILES.program)
+        frac = stretched_edge_fraction(garment.vertices, program.vertices, garment.faces)
+    return float(frac)
+
+
+def usable_styles(config: SynthConfig, root: Path, category: str) -> list[int]:
+    """Indices of the category's style items whose drape did not blow up (:data:`BLOWN_UP_EDGE_FRACTION`);
+    all of them when fewer than two pass (interpolating styles and a PCA need two)."""
+    n = config.count("style")
+    ok = [i for i in range(n) if style_blow_up(root, category, i) <= BLOWN_UP_EDGE_FRACTION]
+    return ok if len(ok) >= 2 else list(range(n))
 
 
 def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int) -> np.ndarray:
@@ -115,7 +146,8 @@ def make_detail_item(config: SynthConfig, category: str, index: int, root: Path)
     t0 = time.perf_counter()
     ss = item_seed(config, "detail", category, index)
     rng = np.random.default_rng(ss)
-    src = int(rng.integers(config.count("style")))
+    usable = usable_styles(config, root, category)
+    src = usable[int(rng.integers(len(usable)))]
     base = load_style(root, category, src)
     ctx = mean_body_context()
     faces = topology(category).faces
@@ -154,7 +186,8 @@ def make_deformation_item(config: SynthConfig, category: str, index: int, root: 
     t0 = time.perf_counter()
     ss = item_seed(config, "deformation", category, index)
     rng = np.random.default_rng(ss)
-    src = int(rng.integers(config.count("style")))
+    usable = usable_styles(config, root, category)
+    src = usable[int(rng.integers(len(usable)))]
     base = load_style(root, category, src)
     faces = topology(category).faces
     phenotypes = sample_phenotypes(rng, config.phenotypes)
@@ -188,9 +221,9 @@ def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -
     ss = item_seed(config, "fine", category, index)
     rng = np.random.default_rng(ss)
     faces = topology(category).faces
-    n_style = config.count("style")
-    k = min(config.styles_per_interpolation, n_style)
-    style_ids = sorted(int(i) for i in rng.choice(n_style, size=k, replace=False))
+    usable = usable_styles(config, root, category)
+    k = min(config.styles_per_interpolation, len(usable))
+    style_ids = sorted(int(usable[i]) for i in rng.choice(len(usable), size=k, replace=False))
     lam = rng.dirichlet(np.ones(k))
     styles = np.stack([load_style(root, category, i) for i in style_ids])
     m_c = compose.interpolate_styles(styles, lam)

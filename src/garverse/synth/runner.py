@@ -174,18 +174,21 @@ def run_synth(config: SynthConfig, out_dir: str | os.PathLike, progress: Progres
 
 
 def fit_pca_models(root: Path, config: SynthConfig) -> dict:
-    """PCA (paper Eq. 4) over each category's style database; reports reconstruction errors."""
+    """PCA (paper Eq. 4) over each category's usable style items (``synth.items.usable_styles``: not
+    blown up); reports reconstruction errors and the items left out."""
     from garverse.garment.pca import NUM_COMPONENTS, fit_pca, reconstruction_error_mm
 
     report = {}
     for c in config.categories:
-        garments = np.stack([synth_items.load_style(root, c, i) for i in range(config.count("style"))])
+        usable = synth_items.usable_styles(config, root, c)
+        garments = np.stack([synth_items.load_style(root, c, i) for i in usable])
         model = fit_pca(c, garments, NUM_COMPONENTS)
         (root / pca_file(c)).parent.mkdir(exist_ok=True)
         model.save(root / pca_file(c))
         err = reconstruction_error_mm(model, garments)
         report[c] = {"file": pca_file(c), "num_components": model.num_components,
                      "num_garments": int(len(garments)),
+                     "blown_up_styles": sorted(set(range(config.count("style"))) - set(usable)),
                      "explained_variance": float(model.explained_variance_ratio.sum()),
                      "train_error_mean_mm": err["mean_mm"], "train_error_max_mm": err["max_mm"]}
     return report
