@@ -19,37 +19,38 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("train", help="train a learned model (coarse estimator, garment parser, normal estimator)",
                               description=__doc__.splitlines()[0])
     models = p.add_subparsers(dest="model", required=True)
-    c = models.add_parser(
-        "coarse", help="the coarse garment estimator (paper §4.1): image -> PCA coefficients of the garment",
-        description="Train the coarse garment estimator on the train split of a synthesis and validate it on "
-                    "the test split. Writes DIR/coarse_estimator.safetensors (weights, config and PCA models), "
-                    "DIR/loss_curve.png, DIR/resume.safetensors and DIR/manifest.json (docs/training.md).")
-    c.add_argument("--data", required=True, help="synthesis directory (garverse synth --out), with renders and PCA")
-    _add_run_arguments(c, COARSE_PRESET_NAMES,
-                       "smoke: a few steps of a small network (checks); ship: the shipped estimator")
-    c.set_defaults(run=run_coarse)
-    g = models.add_parser(
-        "parser", help="the garment parser: photo -> per-pixel garment, skin, hair, footwear labels",
-        description="Train the garment parser on the train split of real labelled photos (the CCP copy, "
-                    "shared/data/ccp) and validate it on its val split. Writes DIR/garment_parser.safetensors, "
-                    "DIR/loss_curve.png, DIR/resume.safetensors and DIR/manifest.json (docs/training.md).")
-    g.add_argument("--data", required=True, help="CCP directory (images/, labels/, labels.json, split.json)")
-    _add_run_arguments(g, PARSER_PRESET_NAMES,
-                       "smoke: a few steps of a tiny network on a few photos (checks); ship: the shipped parser")
+    _add_model(models, "coarse", "the coarse garment estimator (paper §4.1): image -> PCA coefficients of the garment",
+               "the coarse garment estimator on the train split of a synthesis and validate it on the test split",
+               "coarse_estimator.safetensors (weights, config and PCA models)",
+               "synthesis directory (garverse synth --out), with renders and PCA", COARSE_PRESET_NAMES,
+               "smoke: a few steps of a small network (checks); ship: the shipped estimator", run_coarse)
+    g = _add_model(models, "parser", "the garment parser: photo -> per-pixel garment, skin, hair, footwear labels",
+                   "the garment parser on the train split of real labelled photos (the CCP copy, shared/data/ccp) "
+                   "and validate it on its val split", "garment_parser.safetensors",
+                   "CCP directory (images/, labels/, labels.json, split.json)", PARSER_PRESET_NAMES,
+                   "smoke: a few steps of a tiny network on a few photos (checks); ship: the shipped parser",
+                   run_parser)
     g.add_argument("--synthetic", default=None,
                    help="also train on the render views of this synthesis's train split (garverse synth --out)")
     g.add_argument("--init", default=None, help="start from this parser checkpoint's weights (fine-tuning)")
     g.add_argument("--lr", type=float, default=None, help="Adam base learning rate (overrides the preset)")
-    g.set_defaults(run=run_parser)
-    n = models.add_parser(
-        "normals", help="the garment normal estimator: image crop -> front and back garment normal maps",
-        description="Train the garment normal estimator on the train split of a synthesis's render views and "
-                    "validate it on the test split. Writes DIR/normal_estimator.safetensors, DIR/loss_curve.png, "
-                    "DIR/resume.safetensors and DIR/manifest.json (docs/training.md).")
-    n.add_argument("--data", required=True, help="synthesis directory (garverse synth --out), with renders")
-    _add_run_arguments(n, NORMAL_PRESET_NAMES, "smoke: a few steps of a tiny network (checks); ship: the run to ship")
-    n.set_defaults(run=run_normals)
+    _add_model(models, "normals", "the garment normal estimator: image crop -> front and back garment normal maps",
+               "the garment normal estimator on the train split of a synthesis's render views and validate it on "
+               "the test split", "normal_estimator.safetensors",
+               "synthesis directory (garverse synth --out), with renders", NORMAL_PRESET_NAMES,
+               "smoke: a few steps of a tiny network (checks); ship: the run to ship", run_normals)
     return p
+
+
+def _add_model(models, name: str, help_: str, what: str, checkpoint: str, data_help: str,
+               presets: tuple[str, ...], preset_help: str, run) -> argparse.ArgumentParser:
+    """One ``garverse train <name>`` subcommand with the arguments every model has."""
+    m = models.add_parser(name, help=help_, description=f"Train {what}. Writes DIR/{checkpoint}, DIR/loss_curve.png, "
+                                                        "DIR/resume.safetensors and DIR/manifest.json (docs/training.md).")
+    m.add_argument("--data", required=True, help=data_help)
+    _add_run_arguments(m, presets, preset_help)
+    m.set_defaults(run=run)
+    return m
 
 
 def _add_run_arguments(p: argparse.ArgumentParser, presets: tuple[str, ...], preset_help: str) -> None:
@@ -73,15 +74,21 @@ def _command(args: argparse.Namespace) -> str:
 
 
 def run_coarse(args: argparse.Namespace) -> int:
+    from garverse.train.coarse import COARSE_PRESETS, train_coarse
+
+    return _run(args, COARSE_PRESETS, train_coarse)
+
+
+def _run(args: argparse.Namespace, presets, train_fn, **extra) -> int:
+    """Run ``train_fn(data, out, config, command=, resume=, **extra)`` with the preset and the flags."""
     import dataclasses
 
     from garverse.core.compute import configure_threads
-    from garverse.train.coarse import COARSE_PRESETS, train_coarse
 
-    config = COARSE_PRESETS[args.preset]
+    config = presets[args.preset]
     config = dataclasses.replace(config, train=_with_overrides(config.train, args))
     configure_threads(config.train.compute.num_threads)
-    return _report(train_coarse(args.data, args.out, config, command=_command(args), resume=args.resume))
+    return _report(train_fn(args.data, args.out, config, command=_command(args), resume=args.resume, **extra))
 
 
 def _report(result) -> int:
@@ -106,25 +113,12 @@ def _with_overrides(train_config, args: argparse.Namespace):
 
 
 def run_parser(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from garverse.core.compute import configure_threads
     from garverse.train.parser import PARSER_PRESETS, train_parser
 
-    config = PARSER_PRESETS[args.preset]
-    config = dataclasses.replace(config, train=_with_overrides(config.train, args))
-    configure_threads(config.train.compute.num_threads)
-    return _report(train_parser(args.data, args.out, config, command=_command(args), resume=args.resume,
-                                synthetic=args.synthetic, init=args.init))
+    return _run(args, PARSER_PRESETS, train_parser, synthetic=args.synthetic, init=args.init)
 
 
 def run_normals(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from garverse.core.compute import configure_threads
     from garverse.train.normals import NORMAL_PRESETS, train_normals
 
-    config = NORMAL_PRESETS[args.preset]
-    config = dataclasses.replace(config, train=_with_overrides(config.train, args))
-    configure_threads(config.train.compute.num_threads)
-    return _report(train_normals(args.data, args.out, config, command=_command(args), resume=args.resume))
+    return _run(args, NORMAL_PRESETS, train_normals)
