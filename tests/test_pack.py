@@ -143,3 +143,14 @@ def test_cli_missing_pack_is_a_clear_error(tmp_path, capsys):
     assert rc == 2
     assert "no pack here" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_an_unfinished_run_packs_its_finished_items(mini_synth_run, tmp_path):
+    root, _ = mini_synth_run
+    partial = tmp_path / "partial"
+    shutil.copytree(root / "style", partial / "style")  # still simulating: no run manifest, no later databases
+    m = pack_databases(partial, tmp_path / "pack")
+    assert m["categories"][CATEGORY]["counts"] == {"style": CONFIG.count("style"), "detail": 0, "deformation": 0}
+    pack = open_pack(tmp_path / "pack")
+    assert pack.has("style", CATEGORY, 0) and not pack.has("detail", CATEGORY, 0)

@@ -38,7 +38,7 @@ import numpy as np
 from garverse.core.mesh import TriMesh
 from garverse.io.atomic import atomic_dir, write_json
 from garverse.io.config_dict import dataclass_to_dict
-from garverse.io.layout import DEFORMATION_FILES, MANIFEST, item_dir
+from garverse.io.layout import DEFORMATION_FILES, MANIFEST, database_manifest, item_dir
 from garverse.io.lod_pack import (PACK_FORMAT, PACK_MANIFEST, QUANTUM_M, PackError, decode_offsets,
                                   encode_offsets, file_sha256, mesh_key, read_category_npz, write_category_npz)
 from garverse.io.records import read_json_file
@@ -72,12 +72,13 @@ def pack_databases(root: str | os.PathLike, out: str | os.PathLike, categories: 
                    command: str | None = None, quantum_m: float = QUANTUM_M) -> dict:
     """Pack the finished style / detail / deformation items of the synthesis at ``root`` into ``out``.
 
-    Every item present is packed (a run whose fine stage is unfinished can be packed). Returns the
-    pack manifest. Each file is written atomically, ``manifest.json`` last.
+    Every item present is packed (a run still simulating can be packed: its finished items are).
+    Returns the pack manifest. Each file is written atomically, ``manifest.json`` last.
     """
     root, out = Path(root), Path(out)
-    run = read_json_file(root / MANIFEST)
-    config = SynthConfig.from_dict(run["config"])
+    # A finished run's manifest, else (a run still simulating) its style database's: both hold the config.
+    manifest_path = root / MANIFEST if (root / MANIFEST).is_file() else root / database_manifest("style")
+    config = SynthConfig.from_dict(read_json_file(manifest_path)["config"])
     cats = tuple(categories or config.categories)
     out.mkdir(parents=True, exist_ok=True)
     entries = {}
