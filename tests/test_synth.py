@@ -239,6 +239,7 @@ def test_blown_up_style_items_are_not_used(run_dir, tmp_path):
     rec["sim"].pop("stretched_edge_fraction", None)  # as in items written before the field: measured
     (bad / "item.json").write_text(json.dumps(rec))
     assert synth_items.style_blow_up(tmp_path, CATEGORY, 0) > synth_items.BLOWN_UP_EDGE_FRACTION
+    synth_items._usable_styles.cache_clear()  # finished style items never change within a run; this one did
     assert synth_items.usable_styles(config, tmp_path, CATEGORY) == list(range(1, n))
     from garverse.synth.runner import fit_pca_models
 

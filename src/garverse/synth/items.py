@@ -12,6 +12,7 @@ file names, typed records and their writers and readers are the data contract's
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from pathlib import Path
@@ -124,9 +125,15 @@ def style_blow_up(root: Path, category: str, index: int) -> float:
 def usable_styles(config: SynthConfig, root: Path, category: str) -> list[int]:
     """Indices of the category's style items whose drape did not blow up (:data:`BLOWN_UP_EDGE_FRACTION`);
     all of them when fewer than two pass (interpolating styles and a PCA need two)."""
-    n = config.count("style")
-    ok = [i for i in range(n) if style_blow_up(root, category, i) <= BLOWN_UP_EDGE_FRACTION]
-    return ok if len(ok) >= 2 else list(range(n))
+    return list(_usable_styles(str(Path(root).resolve()), category, config.count("style")))
+
+
+@functools.lru_cache(maxsize=64)
+def _usable_styles(root: str, category: str, n: int) -> tuple[int, ...]:
+    # Cached per process: every detail, deformation and fine item asks, and a finished style item
+    # never changes (the style database is complete before the later ones start).
+    ok = [i for i in range(n) if style_blow_up(Path(root), category, i) <= BLOWN_UP_EDGE_FRACTION]
+    return tuple(ok if len(ok) >= 2 else range(n))
 
 
 def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int) -> np.ndarray:
