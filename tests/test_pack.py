@@ -154,3 +154,15 @@ def test_an_unfinished_run_packs_its_finished_items(mini_synth_run, tmp_path):
     assert m["categories"][CATEGORY]["counts"] == {"style": CONFIG.count("style"), "detail": 0, "deformation": 0}
     pack = open_pack(tmp_path / "pack")
     assert pack.has("style", CATEGORY, 0) and not pack.has("detail", CATEGORY, 0)
+
+
+def test_category_file_is_reproducible(tmp_path, rng):
+    from garverse.io.lod_pack import read_category_npz, write_category_npz
+
+    blobs = {"style/00001/garment": encode_offsets(rng.uniform(-1, 1, size=(50, 3)), np.zeros((50, 3))),
+             "style/00000/program": encode_offsets(rng.uniform(-1, 1, size=(50, 3)), np.zeros((50, 3)))}
+    write_category_npz(tmp_path / "a.npz", blobs)
+    write_category_npz(tmp_path / "b.npz", dict(reversed(list(blobs.items()))))
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+    back = read_category_npz(tmp_path / "a.npz")
+    assert set(back) == set(blobs) and all(np.array_equal(back[k], blobs[k]) for k in blobs)

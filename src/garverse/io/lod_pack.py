@@ -86,12 +86,21 @@ def decode_offsets(blob: np.ndarray, reference: np.ndarray, quantum_m: float = Q
 
 
 def write_category_npz(path: str | os.PathLike, blobs: dict[str, np.ndarray]) -> None:
-    """Write a category's mesh blobs (uncompressed npz: the blobs are compressed already), atomically."""
+    """Write a category's mesh blobs as an npz (stored, not deflated: the blobs are compressed
+    already), atomically and byte-for-byte reproducible: entries in sorted order with a fixed
+    timestamp (``np.savez`` stamps the current time), so re-packing unchanged items gives the same
+    file and version control stores it once."""
+    import io
+    import zipfile
+
     from garverse.io.atomic import atomic_path
 
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **blobs)
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as zf:
+            for name in sorted(blobs):
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.ascontiguousarray(blobs[name]), allow_pickle=False)
+                zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buf.getvalue())
 
 
 def read_category_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
