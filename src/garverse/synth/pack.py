@@ -79,7 +79,10 @@ def pack_databases(root: str | os.PathLike, out: str | os.PathLike, categories: 
     # A finished run's manifest, else (a run still simulating) its style database's: both hold the config.
     manifest_path = root / MANIFEST if (root / MANIFEST).is_file() else root / database_manifest("style")
     config = SynthConfig.from_dict(read_json_file(manifest_path)["config"])
-    cats = tuple(categories or config.categories)
+    from garverse.core.categories import CATEGORIES
+
+    # The categories on disk (a run resumed with more categories than it began with has them all).
+    cats = tuple(categories or (c for c in CATEGORIES if (root / "style" / c).is_dir()))
     out.mkdir(parents=True, exist_ok=True)
     entries = {}
     for c in cats:
