@@ -52,8 +52,7 @@ def run(args: argparse.Namespace) -> int:
     if pack_dir is not None and str(pack_dir).lower() != "none":
         from garverse.synth.pack import open_pack
 
-        pack = open_pack(pack_dir)
-        pack.check_compatible(cfg)
+        pack = open_pack(pack_dir)  # run_synth checks it against cfg before writing anything
 
     bars = {}
     progress = None
