@@ -13,6 +13,7 @@ file names, typed records and their writers and readers are the data contract's
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 import logging
 import time
 from pathlib import Path
@@ -219,6 +220,63 @@ def make_deformation_item(config: SynthConfig, category: str, index: int, root: 
         return write_deformation_item(tmp, item, _provenance(ss, t0, sim=_sim_stats(sim)))
 
 
+@dataclass(frozen=True, eq=False)
+class DeformationContext:
+    """What every fine sample drawing one deformation item shares: its body (parameters, rest
+    context, bone transforms, posed vertices), its offsets T (Eq. 3) and the posed companion garments.
+
+    All of it depends only on the deformation item and the run's settings, so one worker computes
+    it once per deformation item (:func:`_deformation_context`) rather than once per fine sample
+    (a deformation item is drawn by ~1/16 of a category's samples; the companion's skinning
+    transfer and push-out were about half of a fine sample's cost).
+    """
+
+    body_params: BodyParams
+    pose_kind: str
+    ctx: object
+    bone_transforms: torch.Tensor
+    offsets: np.ndarray
+    body_posed: np.ndarray
+    others: tuple[TriMesh, ...]
+
+
+@functools.lru_cache(maxsize=8)
+def _deformation_context(root: str, category: str, dfm: int, smooth_iterations: int,
+                         with_other_garments: bool) -> DeformationContext:
+    # Cached per process: a finished deformation item never changes (the runner completes the
+    # deformation database before any fine sample starts), and the result is a pure function of it.
+    from garverse.body.anny_body import get_body
+
+    root_p = Path(root)
+    faces = topology(category).faces
+    fdir = item_dir(root_p, "deformation", category, dfm)
+    body_params, body_json = read_body_params_file(fdir / DEFORMATION_FILES.body)
+    phenotypes = body_params.phenotypes[0].double().numpy()
+    ctx = body_context(phenotypes)
+    with torch.no_grad():
+        state = get_body().forward(body_params)
+    bone_t = state.bone_transforms[0]
+    d_rest = read_mesh(fdir / DEFORMATION_FILES.rest).vertices
+    d_posed = read_mesh(fdir / DEFORMATION_FILES.posed).vertices
+    # D_T's weights: those its source garment got when the database carried it to the shaped body
+    # (the weights come from the mean-body garment; the clearance pass there moves no weights).
+    d_src = read_record(root_p, "deformation", category, dfm)["source_style"]
+    mean = mean_body_context()
+    d_weights = transfer_skinning(load_style(root_p, category, d_src), faces, mean.vertices_rest, mean.skin_weights,
+                                  smooth_iterations).skin_weights
+    offsets = compose.deformation_offsets(d_rest, d_posed, d_weights, bone_t.double().numpy())
+    body_posed = state.vertices_posed[0].double().numpy()
+    others = []
+    companion = category_spec(category).companion if with_other_garments else None
+    if companion is not None:
+        tmpl = get_template(companion)
+        other = pose_garment(tmpl.mesh.vertices, tmpl.mesh.faces, ctx, bone_t, None, smooth_iterations)
+        others.append(TriMesh(resolve_collisions(other, body_posed, ctx.faces), tmpl.mesh.faces))
+    for a in (offsets, body_posed):
+        a.setflags(write=False)  # shared by every sample of this worker that draws the item
+    return DeformationContext(body_params, body_json["pose_kind"], ctx, bone_t, offsets, body_posed, tuple(others))
+
+
 def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -> dict:
     """Fine garment M_D (Eqs. 1-3, 7-10) with its T-posed coarse counterpart and paired renders."""
     from garverse.render.cameras import sample_camera
@@ -244,38 +302,14 @@ def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -
                                    read_mesh(ddir / DETAIL_FILES.fine).vertices)
 
     dfm = int(rng.integers(config.count("deformation")))
-    fdir = item_dir(root, "deformation", category, dfm)
-    body_params, body_json = read_body_params_file(fdir / DEFORMATION_FILES.body)
-    pose_kind = body_json["pose_kind"]
-    phenotypes = body_params.phenotypes[0].double().numpy()
-    ctx = body_context(phenotypes)
-    from garverse.body.anny_body import get_body
-
-    with torch.no_grad():
-        state = get_body().forward(body_params)
-    bone_t = state.bone_transforms[0]
-    d_rest = read_mesh(fdir / DEFORMATION_FILES.rest).vertices
-    d_posed = read_mesh(fdir / DEFORMATION_FILES.posed).vertices
-    # D_T's weights: those its source garment got when the database carried it to the shaped body
-    # (the weights come from the mean-body garment; the clearance pass there moves no weights).
-    d_src = read_record(root, "deformation", category, dfm)["source_style"]
-    mean = mean_body_context()
-    d_weights = transfer_skinning(load_style(root, category, d_src), faces, mean.vertices_rest, mean.skin_weights,
-                                  config.skin_smoothing_iterations).skin_weights
-    offsets = compose.deformation_offsets(d_rest, d_posed, d_weights, bone_t.double().numpy())
-    body_posed = state.vertices_posed[0].double().numpy()
-    m_d = pose_garment(m_l, faces, ctx, bone_t, offsets, config.skin_smoothing_iterations)
-    m_d = resolve_collisions(m_d, body_posed, ctx.faces)
-
-    others = []
-    companion = category_spec(category).companion if config.with_other_garments else None
-    if companion is not None:
-        tmpl = get_template(companion)
-        other = pose_garment(tmpl.mesh.vertices, tmpl.mesh.faces, ctx, bone_t, None, config.skin_smoothing_iterations)
-        others.append(TriMesh(resolve_collisions(other, body_posed, ctx.faces), tmpl.mesh.faces))
+    dc = _deformation_context(str(Path(root).resolve()), category, dfm, config.skin_smoothing_iterations,
+                              config.with_other_garments)
+    m_d = pose_garment(m_l, faces, dc.ctx, dc.bone_transforms, dc.offsets, config.skin_smoothing_iterations)
+    m_d = resolve_collisions(m_d, dc.body_posed, dc.ctx.faces)
+    body_params, pose_kind, body_posed, others = dc.body_params, dc.pose_kind, dc.body_posed, list(dc.others)
 
     garment = TriMesh(m_d, faces)
-    body_mesh = TriMesh(body_posed, ctx.faces)
+    body_mesh = TriMesh(body_posed, dc.ctx.faces)
     render_config = RenderConfig(appearance=config.appearance)
     views = tuple(FINE_FILES.view(v) for v in range(config.renders_per_sample))
     item = FineItem(category, index, garment, TriMesh(m_c, faces), TriMesh(m_l, faces), body_mesh, body_params,
