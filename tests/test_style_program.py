@@ -107,3 +107,24 @@ def test_biharmonic_fill_reproduces_a_plane():
     start[~fixed] += 0.05
     out = biharmonic_fill(faces, start, fixed)
     assert np.abs(out - v).max() < 1e-9
+
+
+def test_style_sampling_is_uniform_unless_skewed_and_stays_in_range():
+    """Unskewed parameters take exactly ``rng.uniform(low, high)``'s values (so adding the skew kept
+    every packed style item's draw); the coat length (skew 3, CCP's short jackets) is drawn as
+    u**3: its median over many draws is near 0.5**3 = 0.125, against 0.5 for a uniform one."""
+    from garverse.core.categories import CATEGORIES
+
+    for c in CATEGORIES:
+        space = style_space(c)
+        skew = np.array([p.skew for p in space.params])
+        a = space.sample(np.random.default_rng(7))
+        u = np.random.default_rng(7).uniform(space.low, space.high)
+        np.testing.assert_array_equal(a[skew == 1.0], u[skew == 1.0])
+        draws = np.stack([space.sample(np.random.default_rng(i)) for i in range(400)])
+        assert (draws >= space.low).all() and (draws <= space.high).all()
+    space = style_space("coat")
+    k = space.names.index("length")
+    assert space.params[k].skew == 3.0
+    lengths = np.stack([space.sample(np.random.default_rng(i)) for i in range(2000)])[:, k]
+    assert 0.09 < np.median(lengths) < 0.16 and lengths.max() > 0.9

@@ -13,7 +13,7 @@ import torch
 
 from garverse.cli.main import main as cli_main
 from garverse.core.categories import category_spec
-from garverse.garment.pca import GarmentPCA
+from garverse.garment.pca import GarmentPCA, fit_pca
 from garverse.io.checkpoint import load_checkpoint
 from garverse.io.config_dict import dataclass_from_dict
 from garverse.io.layout import pca_file
@@ -317,6 +317,58 @@ def test_smoke_preset_writes_a_loadable_checkpoint(smoke_run):
     assert meta["final_val_loss"] == result.final_val_loss and meta["metrics"]["pca_floor_mm"] >= 0
     m = json.loads((out / "manifest.json").read_text())
     assert dataclass_from_dict(TrainConfig, m["config"]) == config.train
+
+
+@pytest.mark.slow
+def test_an_estimator_with_external_pca_decodes_as_the_trained_one(smoke_run, tmp_path):
+    """The shipped form (scripts/ship_coarse.py): the network without its PCA means and components,
+    which it reads from compact PCA files whose SHA-256 it records; decoding agrees with the trained
+    model to the compact files' precision, and a changed or missing PCA file is refused."""
+    from garverse.io.checkpoint import CheckpointError, save_checkpoint
+    from garverse.models.coarse import file_sha256, strip_pca
+
+    _, _, _, result = smoke_run
+    trained = load_coarse_estimator(result.checkpoint)
+    state_dict, config, meta = load_checkpoint(result.checkpoint, type(trained.config))
+    pca_dir = tmp_path / "pca"
+    pca_dir.mkdir()
+    trained.pca_models[CATEGORY].save(pca_dir / f"{CATEGORY}.npz", compact=True)
+    stripped = strip_pca(state_dict)
+    assert f"pca.{CATEGORY}.components" not in stripped and f"pca.{CATEGORY}.coefficient_scale" in stripped
+    path = save_checkpoint(tmp_path / "shipped", stripped, config,
+                           {**meta, "external_pca": {CATEGORY: file_sha256(pca_dir / f"{CATEGORY}.npz")}})
+    assert path.stat().st_size < result.checkpoint.stat().st_size
+    shipped = load_coarse_estimator(path, pca_dir=pca_dir)
+    x = torch.rand(2, 5, config.input_size, config.input_size) * 2 - 1
+    cid = class_ids_of([CATEGORY, CATEGORY])
+    with torch.no_grad():
+        a, b = trained.model(x, cid), shipped.model(x, cid)
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)  # the network and its scales are unchanged
+        d = (trained.model.decode(a, CATEGORY) - shipped.model.decode(b, CATEGORY)).norm(dim=-1).max()
+    assert float(d) < 1e-4  # float16 components: ~2^-12 relative, far below 0.1 mm
+    with pytest.raises(CheckpointError, match="missing"):
+        load_coarse_estimator(path, pca_dir=tmp_path)
+    other = trained.pca_models[CATEGORY]
+    GarmentPCA(CATEGORY, other.mean + 0.001, other.components, other.singular_values,
+               other.explained_variance_ratio).save(pca_dir / f"{CATEGORY}.npz", compact=True)
+    with pytest.raises(CheckpointError, match="differs"):
+        load_coarse_estimator(path, pca_dir=pca_dir)
+
+
+def test_compact_pca_files_round_trip_within_their_precision(tmp_path):
+    rng = np.random.default_rng(0)
+    garments = rng.normal(size=(6, 50, 3)) * 0.05 + np.array([0.0, 0.0, 1.2])
+    model = fit_pca(CATEGORY, garments, 4)
+    model.save(tmp_path / "full.npz")
+    model.save(tmp_path / "compact.npz", compact=True)
+    full, compact = GarmentPCA.load(tmp_path / "full.npz"), GarmentPCA.load(tmp_path / "compact.npz")
+    assert compact.components.dtype == np.float64 and (tmp_path / "compact.npz").stat().st_size < \
+        (tmp_path / "full.npz").stat().st_size
+    np.testing.assert_array_equal(full.components, model.components)
+    np.testing.assert_array_equal(compact.components, model.compacted().components)
+    # float16 keeps 11 significant bits: each entry within 2^-11 of its magnitude (|U_ij| <= 1)
+    assert np.all(np.abs(compact.components - model.components) <= np.abs(model.components) * 2.0 ** -11 + 1e-7)
+    np.testing.assert_allclose(compact.mean, model.mean, rtol=2.0 ** -23, atol=0)
 
 
 @pytest.mark.slow

@@ -31,8 +31,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--person-mask", default=None, help="PNG person mask overriding the automatic one; one photo only")
     p.add_argument("--max-side", type=int, default=None, help="longest side processed (larger photos are downscaled)")
     p.add_argument("--no-fit", action="store_true", help="skip the silhouette fit (the plain LBS-posed garments)")
-    p.add_argument("--coarse-model", default=None,
-                   help="coarse estimator checkpoint (garverse train coarse); default: each category's template")
+    p.add_argument("--coarse-model", default="shipped",
+                   help="coarse estimator checkpoint (garverse train coarse); 'shipped' (default): the shipped "
+                        "estimator; 'none': each category's mean garment, fitted to the masks")
     add_mask_arguments(p)
     p.set_defaults(run=run)
     return p
@@ -64,12 +65,13 @@ def run(args) -> int:
     photos = photo_list(args.photos)
     if (args.mask or args.person_mask) and len(photos) != 1:
         raise ValueError("--mask / --person-mask go with exactly one photo")
-    base = ReconstructConfig(coarse_model=args.coarse_model)
+    coarse_model = None if args.coarse_model == "none" else args.coarse_model
+    if coarse_model not in (None, "shipped") and not Path(coarse_model).is_file():
+        raise ValueError(f"--coarse-model {coarse_model}: no such file")
+    base = ReconstructConfig(coarse_model=coarse_model)
     base = dataclasses.replace(base, body=dataclasses.replace(base.body, **mask_settings(args)))
     if args.no_fit:
         base = dataclasses.replace(base, silhouette_fit=None)
-    if args.coarse_model and not Path(args.coarse_model).is_file():
-        raise ValueError(f"--coarse-model {args.coarse_model}: no such file")
     if args.max_side:
         base = dataclasses.replace(base, body=dataclasses.replace(base.body, max_side_px=args.max_side))
     out_root = Path(args.out)

@@ -66,6 +66,9 @@ class StyleParam:
         default: the template's value.
         unit: "m" (metres), "frac" (0..1 normalised along a body measurement) or "1".
         doc: what it controls.
+        skew: sampling density of the style databases: value = low + (high - low) * u**skew with
+            u uniform on [0, 1); 1 = uniform, > 1 favours values near ``low`` (where real garments
+            are, e.g. coat lengths).
     """
 
     name: str
@@ -74,6 +77,7 @@ class StyleParam:
     default: float
     unit: str
     doc: str
+    skew: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -129,8 +133,8 @@ class CategorySpec:
             raise ValueError(f"{self.name}: tee program constants go with (and only with) a tee layout")
 
 
-def _p(name, low, high, default, unit, doc) -> StyleParam:
-    return StyleParam(name, float(low), float(high), float(default), unit, doc)
+def _p(name, low, high, default, unit, doc, skew=1.0) -> StyleParam:
+    return StyleParam(name, float(low), float(high), float(default), unit, doc, float(skew))
 
 
 _LENGTH_SKIRT = "hem height: 0 = mini (4 cm below the crotch) ... 1 = floor (3 cm below the ankle joints)"
@@ -183,7 +187,13 @@ _SPECS: tuple[CategorySpec, ...] = (
                    collar_rows=6, front_opening=True),
         ("opening", "left_cuff", "right_cuff"),
         (
-            _p("length", 0.0, 1.0, 0.15, "frac", "hem height: 0 = hip (5 cm below the widest hip) ... 1 = ankle"),
+            # Skewed toward short coats: in CCP's train split (406 photos with a coat, blazer, jacket or
+            # cardigan and the feet in view) its hem lies at a median 0.556 of the person's height
+            # (quartiles 0.509 / 0.655, 90th percentile 0.72: a knee), i.e. mostly hip-length jackets,
+            # where a uniform length put the median at mid-calf (benchmarks/bench_ccp_open_fronts.py
+            # --lengths). u**3: median 0.125 (upper thigh), 90th percentile 0.73, ankle still reached.
+            _p("length", 0.0, 1.0, 0.15, "frac", "hem height: 0 = hip (5 cm below the widest hip) ... 1 = ankle",
+               skew=3.0),
             _p("ease", 0.03, 0.12, 0.04, "m", "looseness of the body: fitted ... oversized [m]"),
             _p("flare", 0.0, 0.6, 0.1, "frac", _FLARE),
             _p("sleeve_length", 0.5, 1.0, 0.95, "frac", "sleeve length as a fraction of shoulder-to-wrist"),

@@ -53,18 +53,32 @@ class GarmentPCA:
         flat = a @ self.components
         return self.mean + flat.reshape(*a.shape[:-1], *self.mean.shape)
 
-    def save(self, path: str | os.PathLike) -> None:
+    def save(self, path: str | os.PathLike, compact: bool = False) -> None:
+        """``compact``: the mean in float32 and the components in float16 (a quarter of the size;
+        the shipped models). Decoding then differs by at most ~1e-3 of a coefficient's effect (the
+        components' relative precision 2^-11), e.g. ~5 µm per vertex for a coefficient of 0.5 m:
+        far below the garments' millimetre scale. :meth:`load` returns float64 either way."""
+        mean, comps = ((self.mean.astype(np.float32), self.components.astype(np.float16)) if compact
+                       else (self.mean, self.components))
         with atomic_path(Path(path)) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, category=np.array(self.category), mean=self.mean,
-                                    components=self.components, singular_values=self.singular_values,
+                np.savez_compressed(fh, category=np.array(self.category), mean=mean,
+                                    components=comps, singular_values=self.singular_values,
                                     explained_variance_ratio=self.explained_variance_ratio)
+
+    def compacted(self) -> "GarmentPCA":
+        """This model as :meth:`save` (``compact=True``) stores it, read back (float64 arrays)."""
+        return GarmentPCA(self.category, self.mean.astype(np.float32).astype(np.float64),
+                          self.components.astype(np.float16).astype(np.float64),
+                          np.asarray(self.singular_values, np.float64),
+                          np.asarray(self.explained_variance_ratio, np.float64))
 
     @staticmethod
     def load(path: str | os.PathLike) -> "GarmentPCA":
         with np.load(Path(path)) as d:
-            return GarmentPCA(validate_category(str(d["category"])), d["mean"], d["components"],
-                              d["singular_values"], d["explained_variance_ratio"])
+            return GarmentPCA(validate_category(str(d["category"])), d["mean"].astype(np.float64),
+                              d["components"].astype(np.float64), d["singular_values"].astype(np.float64),
+                              d["explained_variance_ratio"].astype(np.float64))
 
 
 def fit_pca(category: str, garments: np.ndarray, num_components: int = NUM_COMPONENTS) -> GarmentPCA:

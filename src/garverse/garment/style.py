@@ -56,8 +56,12 @@ class StyleSpace:
         return s
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
-        """Uniform over the box: every corner of the space (mini/floor, pencil/circle...) is reachable."""
-        return rng.uniform(self.low, self.high)
+        """Over the whole box, so every corner of the space (mini/floor, pencil/circle...) is reachable:
+        uniform per parameter, or denser near ``low`` for a parameter with ``skew`` > 1
+        (``StyleParam.skew``). Unskewed parameters get exactly ``rng.uniform(low, high)``'s values."""
+        u = rng.random(len(self))
+        skew = np.array([p.skew for p in self.params])
+        return self.low + (self.high - self.low) * np.where(skew == 1.0, u, u ** skew)
 
     def as_dict(self, style: np.ndarray) -> dict[str, float]:
         return {n: float(v) for n, v in zip(self.names, self.validate(style))}

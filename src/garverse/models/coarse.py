@@ -43,6 +43,7 @@ import dataclasses
 import math
 import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Mapping, NamedTuple
 
 import numpy as np
@@ -402,12 +403,66 @@ class LoadedCoarseEstimator(NamedTuple):
     """{category: the PCA model its head's coefficients decode with}."""
 
 
-def load_coarse_estimator(path: str | os.PathLike, device: str = "cpu") -> LoadedCoarseEstimator:
-    """A trained coarse estimator from one checkpoint (``garverse train coarse``'s
-    ``coarse_estimator.safetensors``): the network, its config and its PCA models.
-    Raises ``garverse.io.checkpoint.CheckpointError`` (a ``ValueError``) naming the file when it
-    is missing, damaged, or not a coarse estimator."""
-    from garverse.io.checkpoint import load_module
+def shipped_coarse_estimator() -> Path | None:
+    """The shipped coarse estimator (``assets/coarse/coarse_estimator.safetensors``, made as its
+    ``provenance.json`` says), or None when this install has none."""
+    from importlib import resources
 
-    model, config, _ = load_module(path, CoarseEstimatorConfig, CoarseEstimator, device)
+    path = Path(str(resources.files("garverse"))) / "assets" / "coarse" / "coarse_estimator.safetensors"
+    return path if path.is_file() else None
+
+
+#: The buffers of each category's PCA model that a shipped estimator leaves to the shipped
+#: statistical models (``assets/pca/<category>.npz``); its metadata ``external_pca`` holds each
+#: file's SHA-256, so the estimator never decodes with a basis other than the one it was shipped with.
+EXTERNAL_PCA_BUFFERS = ("mean", "components")
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def strip_pca(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The state dict without the PCA models' large buffers (:data:`EXTERNAL_PCA_BUFFERS`)."""
+    return {k: v for k, v in state_dict.items()
+            if not (k.startswith("pca.") and k.rsplit(".", 1)[-1] in EXTERNAL_PCA_BUFFERS)}
+
+
+def load_coarse_estimator(path: str | os.PathLike, device: str = "cpu",
+                          pca_dir: str | os.PathLike | None = None) -> LoadedCoarseEstimator:
+    """A trained coarse estimator from one checkpoint (``garverse train coarse``'s
+    ``coarse_estimator.safetensors``, or the shipped one of ``scripts/ship_coarse.py``): the
+    network, its config and its PCA models.
+
+    A checkpoint whose metadata names ``external_pca`` ({category: SHA-256}) carries its PCA means
+    and components in ``pca_dir`` (default: the shipped ``assets/pca``) instead; each file must
+    have the recorded digest. Raises ``garverse.io.checkpoint.CheckpointError`` (a ``ValueError``)
+    naming the file when it is missing, damaged, not a coarse estimator, or its PCA files differ."""
+    from garverse.garment.pca import shipped_pca_dir
+    from garverse.io.checkpoint import CheckpointError, load_checkpoint
+
+    state_dict, config, metadata = load_checkpoint(path, CoarseEstimatorConfig, device)
+    external = metadata.get("external_pca") or {}
+    if external:
+        directory = Path(pca_dir) if pca_dir is not None else shipped_pca_dir()
+        if sorted(external) != sorted(config.categories):
+            raise CheckpointError(f"{path}: external_pca names {sorted(external)}, the model has "
+                                  f"{sorted(config.categories)}")
+        state_dict = dict(state_dict)
+        for cat, digest in external.items():
+            f = directory / f"{cat}.npz"
+            if not f.is_file() or file_sha256(f) != digest:
+                raise CheckpointError(f"{path}: needs the PCA model {f} with SHA-256 {digest[:12]}..., "
+                                      f"{'which differs' if f.is_file() else 'which is missing'}")
+            m = GarmentPCA.load(f)
+            state_dict[f"pca.{cat}.mean"] = torch.as_tensor(m.mean, dtype=torch.float32, device=device)
+            state_dict[f"pca.{cat}.components"] = torch.as_tensor(m.components, dtype=torch.float32, device=device)
+    model = CoarseEstimator(config).to(device)
+    try:
+        model.load_state_dict(state_dict, strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: tensors do not fit the saved config: {exc}") from exc
+    model.eval()
     return LoadedCoarseEstimator(model, config, model.pca_models())

@@ -56,6 +56,20 @@ CATEGORY_COLOURS = {"top": (0.86, 0.24, 0.55), "coat": (0.95, 0.62, 0.15), "pant
 BODY_COLOUR = (0.8, 0.7, 0.6)
 
 
+#: ``ReconstructConfig.coarse_model`` value meaning "the shipped coarse estimator".
+SHIPPED = "shipped"
+
+
+def resolve_coarse_model(coarse_model: str | None) -> str | None:
+    """The checkpoint path a ``coarse_model`` setting names (None: no estimator)."""
+    if coarse_model == SHIPPED:
+        from garverse.models.coarse import shipped_coarse_estimator
+
+        path = shipped_coarse_estimator()
+        return None if path is None else str(path)
+    return coarse_model
+
+
 @dataclass(frozen=True)
 class ReconstructConfig:
     """Settings of ``garverse reconstruct``."""
@@ -66,9 +80,11 @@ class ReconstructConfig:
     """Without a coarse model: start from the category's mean garment of the shipped statistical
     model (``assets/pca``, Eq. 4 at alpha = 0; the silhouette fit then moves its coefficients), or
     from its template (the garment program's default style; the fit moves only its placement)."""
-    coarse_model: str | None = None
+    coarse_model: str | None = SHIPPED
     """A ``garverse train coarse`` checkpoint (``coarse_estimator.safetensors``): the T-posed
-    garment is then G(alpha) with alpha predicted from the photo; None: the category's template."""
+    garment is then G(alpha) with alpha predicted from the photo. :data:`SHIPPED` (the default): the
+    shipped estimator (``models.coarse.shipped_coarse_estimator``) when this install has one;
+    None, or a category the estimator lacks: ``garment_model`` decides."""
     silhouette_fit: SilhouetteFitConfig | None = field(default_factory=lambda: RECONSTRUCT_FIT)
     """Refine each garment so its projection matches its masks (``recon.silhouette_fit``): its PCA
     coefficients when a coarse model gives a PCA basis, and a small translation and scale; None: off."""
@@ -163,7 +179,8 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
     timings["body_model"] = time.perf_counter() - t
 
     guesses = sorted(_guesses(res, categories), key=lambda g: LAYER_RANK[g.category])
-    estimator = load_estimator(config.coarse_model) if config.coarse_model else None
+    model_path = resolve_coarse_model(config.coarse_model)
+    estimator = load_estimator(model_path) if model_path else None
     garments: list[ReconstructedGarment] = []
     posed_so_far: list[TriMesh] = []
     for g in guesses:
@@ -175,7 +192,8 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
         if estimator is not None and g.category in estimator.config.categories:
             coefficients, g_tpose = estimate_coarse(estimator, res, g)
             stds = estimator.model.pca[g.category].coefficient_scale.detach().double().numpy()
-            source, pca = str(config.coarse_model), (estimator.pca_models[g.category], stds)
+            source, pca = ("shipped" if config.coarse_model == SHIPPED else str(model_path)), \
+                (estimator.pca_models[g.category], stds)
         elif shipped is not None:  # the category's mean garment G(0) (Eq. 4), coefficients fitted below
             pca, source = shipped, "pca_mean"
             coefficients, g_tpose = np.zeros(shipped[0].num_components), shipped[0].mean.astype(np.float64)

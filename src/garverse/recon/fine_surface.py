@@ -1,0 +1,211 @@
+"""The implicit fine garment M_I as a mesh (paper §4.3): marching cubes over the occupancy of
+``models.implicit.ImplicitSurface``, the network queried **only in a narrow band** around the posed
+coarse garment M_P (issue 9).
+
+Grid: voxel centres ``origin + voxel_m (i, j, k)`` over the axis-aligned box of the hole-capped
+M_P grown by ``padding_m`` (default: ``band_m`` plus two voxels; :data:`DENSE_PADDING_M` for a
+dense grid). Each voxel's occupancy is
+
+- the network's s(p), if p lies within ``band_m`` of capped M_P (|d(p)| <= band_m, d the signed
+  distance of ``models.implicit.coarse_prior``);
+- else capped M_P's own: 1 inside (d < 0), 0 outside.
+
+The band is found hierarchically, so that only a small part of the grid's distances is computed
+either: blocks of ``block_voxels``³ voxels get d at their centre; a block with |d| > band_m + r
+(r the distance from its centre to its farthest voxel centre) has all its voxels farther than
+band_m from M_P and on one side of it (the segment to any of them is shorter than |d|, so it does
+not cross the surface), so the block takes that side; only the other blocks get per-voxel
+distances. The result equals the per-voxel rule above exactly (tested against it,
+:func:`band_occupancy_reference`).
+
+The mesh is marching cubes (``skimage.measure.marching_cubes``, Lewiner) of that field at
+``level`` (0.5) on the grid padded by one empty voxel (so it is closed), faces counter-clockwise
+seen from outside (docs/conventions.md). ``band_m = math.inf`` evaluates the network on every voxel
+(the dense grid the band is compared against). The network queries of the band grow with the
+garment's area over the voxel's square, the dense grid's with the box's volume over the voxel's
+cube (docs/implicit.md gives measured counts).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from garverse.core.mesh import TriMesh
+from garverse.geometry.closing import cap_holes
+from garverse.models.implicit import (CoarsePrior, ImplicitSurface, ImplicitView, capped_signed_distance,
+                                      query_occupancy)
+
+#: Padding (m) of a dense grid (``band_m`` infinite) beyond the coarse garment's box.
+DENSE_PADDING_M = 0.05
+#: The voxels of a 256³ grid: the dense evaluation a PIFu-style extraction runs.
+DENSE_256_QUERIES = 256 ** 3
+
+#: ``occupancy_fn(points_world (N, 3) metres, prior) -> (N,) occupancy in [0, 1]``.
+OccupancyFn = Callable[[np.ndarray, CoarsePrior], np.ndarray]
+
+
+@dataclass(frozen=True, eq=False)
+class FineSurface:
+    """What :func:`extract_surface` returns.
+
+    Attributes:
+        mesh: M_I, the level set's closed triangle mesh, world frame, metres, faces CCW seen from
+            outside (empty when the field does not cross ``level``).
+        num_queries: points the network evaluated.
+        num_voxels: voxels of the grid (the queries of a dense evaluation of the same grid).
+        grid_shape: (nx, ny, nz) voxels.
+        origin_m: (3,) world position of voxel (0, 0, 0)'s centre.
+        voxel_m: voxel side, metres.
+        band_m: half-width of the band (inf: dense).
+    """
+
+    mesh: TriMesh
+    num_queries: int
+    num_voxels: int
+    grid_shape: tuple[int, int, int]
+    origin_m: np.ndarray
+    voxel_m: float
+    band_m: float
+
+
+@dataclass(frozen=True, eq=False)
+class OccupancyGrid:
+    """(nx, ny, nz) float64 ``occupancy`` with voxel (i, j, k) at ``origin_m + voxel_m (i, j, k)``,
+    and the number of voxels whose value ``occupancy_fn`` gave."""
+
+    occupancy: np.ndarray
+    origin_m: np.ndarray
+    voxel_m: float
+    num_queries: int
+
+
+def _grid(closed: TriMesh, voxel_m: float, padding_m: float) -> tuple[np.ndarray, tuple[int, int, int]]:
+    lo = closed.vertices.min(0) - padding_m
+    hi = closed.vertices.max(0) + padding_m
+    shape = tuple(int(n) for n in np.ceil((hi - lo) / voxel_m).astype(int) + 1)
+    return lo, shape
+
+
+def _check(band_m: float, voxel_m: float, block_voxels: int) -> None:
+    if not voxel_m > 0 or not band_m >= 0 or block_voxels < 1:
+        raise ValueError(f"need voxel_m > 0, band_m >= 0, block_voxels >= 1 (got {voxel_m}, {band_m}, {block_voxels})")
+
+
+def _default_padding(band_m: float, voxel_m: float) -> float:
+    return (DENSE_PADDING_M if math.isinf(band_m) else band_m) + 2.0 * voxel_m
+
+
+def band_occupancy(occupancy_fn: OccupancyFn, coarse_mesh: TriMesh, band_m: float, voxel_m: float,
+                   padding_m: float | None = None, block_voxels: int = 4, chunk_points: int = 1 << 20
+                   ) -> OccupancyGrid:
+    """The narrow-band occupancy grid (module docstring) of ``occupancy_fn`` around the posed
+    coarse garment ``coarse_mesh`` (world, metres; open, capped here). ``band_m = math.inf``: every
+    voxel is queried."""
+    _check(band_m, voxel_m, block_voxels)
+    closed = cap_holes(coarse_mesh)
+    pad = _default_padding(band_m, voxel_m) if padding_m is None else float(padding_m)
+    origin, shape = _grid(closed, voxel_m, pad)
+    n = np.array(shape)
+    occ = np.zeros(shape, dtype=np.float64)
+    queries = 0
+
+    def evaluate(idx: np.ndarray) -> None:
+        """Per-voxel rule on the (K, 3) voxel indices ``idx``."""
+        nonlocal queries
+        for start in range(0, len(idx), chunk_points):
+            ijk = idx[start:start + chunk_points]
+            p = origin + ijk * voxel_m
+            sdf, closest = capped_signed_distance(p, closed)
+            value = (sdf < 0).astype(np.float64)
+            near = np.abs(sdf) <= band_m
+            if near.any():
+                value[near] = occupancy_fn(p[near], CoarsePrior(sdf[near], (p - closest)[near]))
+                queries += int(near.sum())
+            occ[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = value
+
+    if math.isinf(band_m):
+        evaluate(np.indices(shape).reshape(3, -1).T)
+        return OccupancyGrid(occ, origin, float(voxel_m), queries)
+    b = block_voxels
+    nb = -(-n // b)
+    blocks = np.indices(tuple(nb)).reshape(3, -1).T
+    # Each block's centre, over its voxels that lie inside the grid (the last block may be partial).
+    first = blocks * b
+    last = np.minimum(first + b, n) - 1
+    centre = origin + 0.5 * (first + last) * voxel_m
+    radius = 0.5 * np.linalg.norm(last - first, axis=1) * voxel_m
+    sdf_block, _ = capped_signed_distance(centre, closed)
+    far = np.abs(sdf_block) > band_m + radius
+    inside = (sdf_block < 0).reshape(tuple(nb))
+    occ[...] = np.repeat(np.repeat(np.repeat(inside, b, 0), b, 1), b, 2)[:n[0], :n[1], :n[2]]
+    near_blocks = blocks[~far]
+    if len(near_blocks):
+        offsets = np.indices((b, b, b)).reshape(3, -1).T
+        idx = (near_blocks[:, None, :] * b + offsets[None]).reshape(-1, 3)
+        evaluate(idx[(idx < n).all(1)])
+    return OccupancyGrid(occ, origin, float(voxel_m), queries)
+
+
+def band_occupancy_reference(occupancy_fn: OccupancyFn, coarse_mesh: TriMesh, band_m: float, voxel_m: float,
+                             padding_m: float | None = None) -> OccupancyGrid:
+    """Slow, obvious oracle of :func:`band_occupancy`: every voxel's signed distance, then the
+    per-voxel rule."""
+    closed = cap_holes(coarse_mesh)
+    pad = _default_padding(band_m, voxel_m) if padding_m is None else float(padding_m)
+    origin, shape = _grid(closed, voxel_m, pad)
+    p = origin + np.indices(shape).reshape(3, -1).T * voxel_m
+    sdf, closest = capped_signed_distance(p, closed)
+    near = np.abs(sdf) <= band_m
+    value = (sdf < 0).astype(np.float64)
+    if near.any():
+        value[near] = occupancy_fn(p[near], CoarsePrior(sdf[near], (p - closest)[near]))
+    return OccupancyGrid(value.reshape(shape), origin, float(voxel_m), int(near.sum()))
+
+
+def occupancy_to_mesh(grid: OccupancyGrid, level: float = 0.5) -> TriMesh:
+    """Marching cubes of ``grid`` at ``level``, padded by one empty voxel (a closed surface), world
+    vertices, faces CCW seen from outside; an empty mesh when nothing crosses ``level``."""
+    from skimage.measure import marching_cubes
+
+    vol = np.pad(grid.occupancy, 1, mode="constant", constant_values=0.0)
+    if not (vol.max() > level > vol.min()):
+        return TriMesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
+    verts, faces, _, _ = marching_cubes(vol, level=level, spacing=(grid.voxel_m,) * 3, allow_degenerate=False)
+    # skimage's triangles (gradient_direction="descent") are counter-clockwise seen from the side
+    # of *higher* values, the inside of an occupancy: reversed, they are CCW seen from outside.
+    return TriMesh(grid.origin_m - grid.voxel_m + verts, faces[:, ::-1].astype(np.int64))
+
+
+def extract_band_surface(occupancy_fn: OccupancyFn, coarse_mesh: TriMesh, band_m: float, voxel_m: float, *,
+                         padding_m: float | None = None, block_voxels: int = 4, level: float = 0.5,
+                         chunk_points: int = 1 << 20) -> FineSurface:
+    """M_I of any occupancy function (world points + their coarse prior -> occupancy), queried in
+    the band ``band_m`` around ``coarse_mesh`` (module docstring)."""
+    grid = band_occupancy(occupancy_fn, coarse_mesh, band_m, voxel_m, padding_m, block_voxels, chunk_points)
+    return FineSurface(occupancy_to_mesh(grid, level), grid.num_queries, int(grid.occupancy.size),
+                       tuple(grid.occupancy.shape), grid.origin_m, grid.voxel_m, float(band_m))
+
+
+def extract_surface(model: ImplicitSurface, view: ImplicitView, coarse_mesh: TriMesh, band_m: float = 0.05,
+                    voxel_m: float = 0.005, *, padding_m: float | None = None, block_voxels: int = 4,
+                    level: float = 0.5, chunk_points: int = 65536) -> FineSurface:
+    """M_I of a trained :class:`~garverse.models.implicit.ImplicitSurface` on one image
+    (``view``: ``models.implicit.implicit_view``), the network evaluated only within ``band_m``
+    (metres) of the posed coarse garment ``coarse_mesh`` M_P (world, metres, open) on a
+    ``voxel_m`` grid; ``band_m = math.inf`` for the dense evaluation. The image is encoded once."""
+    import torch
+
+    model.eval()
+    with torch.no_grad():
+        device = next(model.parameters()).device
+        features = model.encode(view.image[None].to(device))
+
+    def occupancy_fn(points: np.ndarray, prior: CoarsePrior) -> np.ndarray:
+        return query_occupancy(model, view, points, prior, chunk_points, features)
+
+    return extract_band_surface(occupancy_fn, coarse_mesh, band_m, voxel_m, padding_m=padding_m,
+                                block_voxels=block_voxels, level=level, chunk_points=chunk_points)
