@@ -13,6 +13,10 @@ COARSE_PRESET_NAMES = ("smoke", "ship")
 PARSER_PRESET_NAMES = ("smoke", "ship")
 #: Presets of ``garverse train normals`` (``garverse.train.normals.NORMAL_PRESETS``).
 NORMAL_PRESET_NAMES = ("smoke", "ship")
+#: Presets of ``garverse train boundary`` (``garverse.train.boundary.BOUNDARY_PRESETS``).
+BOUNDARY_PRESET_NAMES = ("smoke", "ship")
+#: Presets of ``garverse train implicit`` (``garverse.train.implicit.IMPLICIT_PRESETS``).
+IMPLICIT_PRESET_NAMES = ("smoke", "ship")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -39,6 +43,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                "the test split", "normal_estimator.safetensors",
                "synthesis directory (garverse synth --out), with renders", NORMAL_PRESET_NAMES,
                "smoke: a few steps of a tiny network (checks); ship: the run to ship", run_normals)
+    g = _add_model(models, "boundary", "the geometry-aware boundary predictor: boundary-cylinder occupancies",
+                   "the geometry-aware boundary predictor (paper §4.4) on the train split of a synthesis and "
+                   "validate it on the test split", "boundary_predictor.safetensors",
+                   "synthesis directory (garverse synth --out), with renders", BOUNDARY_PRESET_NAMES,
+                   "smoke: a few steps of a tiny network (checks); ship: the run to ship", run_boundary)
+    g.add_argument("--no-triplane", action="store_true",
+                   help="the 2D-only ablation: pixel-aligned features only, no triplane of the coarse garment")
+    _add_model(models, "implicit", "the pixel-aligned implicit fine surface: image crop + normals + posed coarse "
+               "garment -> occupancy", "the implicit fine surface on the train split of a synthesis and validate it "
+               "on the test split", "implicit_surface.safetensors",
+               "synthesis directory (garverse synth --out), with renders", IMPLICIT_PRESET_NAMES,
+               "smoke: a few steps of a tiny network (checks); ship: the run to ship", run_implicit)
     return p
 
 
@@ -122,3 +138,22 @@ def run_normals(args: argparse.Namespace) -> int:
     from garverse.train.normals import NORMAL_PRESETS, train_normals
 
     return _run(args, NORMAL_PRESETS, train_normals)
+
+
+def run_implicit(args: argparse.Namespace) -> int:
+    from garverse.train.implicit import IMPLICIT_PRESETS, train_implicit
+
+    return _run(args, IMPLICIT_PRESETS, train_implicit)
+
+
+def run_boundary(args: argparse.Namespace) -> int:
+    from garverse.train.boundary import BOUNDARY_PRESETS, train_boundary
+
+    if not args.no_triplane:
+        return _run(args, BOUNDARY_PRESETS, train_boundary)
+    presets = {k: v.without_triplane() for k, v in BOUNDARY_PRESETS.items()}
+
+    def train_2d(data, out, config, command, resume):
+        return train_boundary(data, out, config, command=command + " --no-triplane", resume=resume)
+
+    return _run(args, presets, train_2d)

@@ -162,7 +162,7 @@ def boundary_mask(class_ids: torch.Tensor) -> torch.Tensor:
     return torch.arange(MAX_BOUNDARIES, device=class_ids.device)[None] < counts[class_ids.long()][:, None]
 
 
-def polyline_closest(points: np.ndarray, polyline: np.ndarray, closed: bool = True,
+def polyline_closest(points: np.ndarray, polyline: np.ndarray, closed: bool = True, max_distance: float | None = None,
                      chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
     """Exact closest points of ``points`` on a polyline (every segment tried: the slow, obvious way;
     a loop has <= 300 segments).
@@ -170,6 +170,9 @@ def polyline_closest(points: np.ndarray, polyline: np.ndarray, closed: bool = Tr
     Args:
         points: (N, 3) any frame and units.
         polyline: (K, 3) vertices in order; ``closed`` joins the last to the first.
+        max_distance: when given, only points that may lie within it are solved (a KD-tree over the
+            vertices: a point within d of a segment is within d + half its length of an endpoint);
+            the others get distance ``inf`` and arc length ``nan``.
     Returns:
         (distance (N,) float64, arc length (N,) float64 of the closest point from vertex 0 along the
         polyline's direction, in [0, length)).
@@ -182,22 +185,34 @@ def polyline_closest(points: np.ndarray, polyline: np.ndarray, closed: bool = Tr
     seg_len = np.linalg.norm(ab, axis=1)
     start = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
     inv = 1.0 / np.maximum(seg_len ** 2, 1e-30)
-    dist, arc = np.empty(len(p)), np.empty(len(p))
-    for s in range(0, len(p), chunk):
-        ap = p[s:s + chunk, None, :] - a[None]
+    dist, arc = np.full(len(p), np.inf), np.full(len(p), np.nan)
+    rows = np.arange(len(p))
+    if max_distance is not None:
+        from scipy.spatial import cKDTree
+
+        reach = max_distance + 0.5 * float(seg_len.max(initial=0.0)) + 1e-12
+        rows = rows[np.isfinite(cKDTree(np.asarray(polyline, dtype=np.float64)).query(
+            p, k=1, distance_upper_bound=reach)[0])]
+    for s in range(0, len(rows), chunk):
+        r = rows[s:s + chunk]
+        ap = p[r, None, :] - a[None]
         t = np.clip((ap * ab[None]).sum(-1) * inv[None], 0.0, 1.0)
         d2 = ((ap - t[..., None] * ab[None]) ** 2).sum(-1)
         k = np.argmin(d2, axis=1)
-        rows = np.arange(len(k))
-        dist[s:s + chunk] = np.sqrt(d2[rows, k])
-        arc[s:s + chunk] = start[k] + t[rows, k] * seg_len[k]
+        i = np.arange(len(k))
+        dist[r] = np.sqrt(d2[i, k])
+        arc[r] = start[k] + t[i, k] * seg_len[k]
     return dist, arc
 
 
 def cylinder_occupancy(points: np.ndarray, polyline: np.ndarray, radius_m: float, closed: bool = True) -> np.ndarray:
     """(N,) bool ground truth: the distance of each point to the polyline (exact, :func:`polyline_closest`)
     is at most ``radius_m``, i.e. the point lies in the boundary cylinder (a tube about the loop)."""
-    return polyline_closest(points, polyline, closed)[0] <= radius_m
+    return polyline_closest(points, polyline, closed, max_distance=radius_m)[0] <= radius_m
+
+
+#: The cloud's proximity channels are 0 beyond this many sigmas (exp(-12.5) = 4e-6).
+PROXIMITY_CUTOFF_SIGMAS = 5.0
 
 
 def bounding_cube(vertices: np.ndarray, margin: float) -> np.ndarray:
@@ -217,7 +232,7 @@ def cloud_features(vertices: np.ndarray, faces: np.ndarray, loops: Sequence[np.n
         vertices, faces: the posed coarse garment (world, metres; faces counter-clockwise from outside).
         loops: its boundary loops' (K_j, 3) positions in slot order (at most MAX_BOUNDARIES).
         num_points: area-uniform samples (``geometry.sampling.sample_surface``, seeded).
-        sigma_m: proximity length scale.
+        sigma_m: proximity length scale (0 beyond :data:`PROXIMITY_CUTOFF_SIGMAS` sigmas).
     """
     from garverse.geometry.sampling import sample_surface
 
@@ -226,8 +241,9 @@ def cloud_features(vertices: np.ndarray, faces: np.ndarray, loops: Sequence[np.n
     s = sample_surface(vertices, faces, num_points, seed)
     prox = np.zeros((num_points, MAX_BOUNDARIES))
     for j, loop in enumerate(loops):
-        d, _ = polyline_closest(s.points, loop)
-        prox[:, j] = np.exp(-0.5 * (d / sigma_m) ** 2)
+        cutoff = PROXIMITY_CUTOFF_SIGMAS * sigma_m
+        d, _ = polyline_closest(s.points, loop, max_distance=cutoff)
+        prox[:, j] = np.where(d <= cutoff, np.exp(-0.5 * (np.minimum(d, cutoff) / sigma_m) ** 2), 0.0)
     return np.concatenate([s.points, s.normals, prox], axis=1).astype(np.float32)
 
 

@@ -65,6 +65,7 @@ from torch.nn import functional as F
 from garverse.core.camera import PerspectiveCamera
 from garverse.core.mesh import TriMesh
 from garverse.geometry.closing import cap_holes
+from garverse.geometry.collision import WINDING_INSIDE_THRESHOLD
 from garverse.geometry.projection import camera_tensors, project_points
 from garverse.models.coarse import (DEFAULT_CROP_MARGIN, CoarseSource, CropBox, coarse_source, crop_box,
                                     sample_source, window_source)
@@ -186,19 +187,25 @@ class CoarsePrior:
 
 
 def capped_signed_distance(points_world: np.ndarray, closed_mesh: TriMesh) -> tuple[np.ndarray, np.ndarray]:
-    """((N,) signed distance, (N, 3) closest points) of points to a *closed* mesh (libigl's AABB
-    tree), outside positive. The sign is the fast winding number's (> 0.5 inside): a posed garment
-    can intersect itself a little, where a pseudo-normal sign flips but the winding number stays
-    robust (Jacobson et al. 2013; as ``geometry.collision``)."""
+    """((N,) signed distance, (N, 3) closest points) of points to a *closed* mesh, outside positive.
+
+    The distance is libigl's exact point-to-triangle distance (AABB tree, float64); the sign is
+    the fast winding number's (> 0.5 inside, Jacobson et al. 2013), which stays right where a
+    posed garment intersects itself a little and a pseudo-normal sign would flip. (Not
+    ``igl.signed_distance`` with a winding-number sign: it scales the distance by ``1 - 2 w``, so
+    the fast winding number's approximation error shows in the magnitude, ~1e-4 relative.)
+    """
     import igl
 
     q = np.ascontiguousarray(points_world, dtype=np.float64).reshape(-1, 3)
     if len(q) == 0:
         return np.zeros(0), np.zeros((0, 3))
-    s, _, c, _ = igl.signed_distance(q, np.ascontiguousarray(closed_mesh.vertices, dtype=np.float64),
-                                     np.ascontiguousarray(closed_mesh.faces, dtype=np.int64),
-                                     sign_type=igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
-    return np.asarray(s, dtype=np.float64), np.asarray(c, dtype=np.float64)
+    v = np.ascontiguousarray(closed_mesh.vertices, dtype=np.float64)
+    f = np.ascontiguousarray(closed_mesh.faces, dtype=np.int64)
+    d2, _, closest = igl.point_mesh_squared_distance(q, v, f)
+    inside = np.asarray(igl.fast_winding_number(v, f, q)) > WINDING_INSIDE_THRESHOLD
+    distance = np.sqrt(np.maximum(np.asarray(d2, dtype=np.float64), 0.0))
+    return np.where(inside, -distance, distance), np.asarray(closest, dtype=np.float64)
 
 
 def coarse_prior(points_world: np.ndarray, coarse_mesh: TriMesh, is_closed: bool = False) -> CoarsePrior:
@@ -260,7 +267,7 @@ class ImplicitView:
 
 def implicit_view(rgb: np.ndarray, mask_visible: np.ndarray, mask_amodal: np.ndarray, normals_front: np.ndarray,
                   normals_back: np.ndarray, camera: PerspectiveCamera, coarse_vertices_world: np.ndarray,
-                  config: "ImplicitSurfaceConfig") -> ImplicitView:
+                  config: ImplicitSurfaceConfig) -> ImplicitView:
     """The :class:`ImplicitView` of an image (arrays as :func:`implicit_input`; ``camera`` the
     image's; the posed coarse garment's (V, 3) world vertices give z_ref)."""
     image, box = implicit_input(rgb, mask_visible, mask_amodal, normals_front, normals_back, config.input_size,
@@ -288,12 +295,11 @@ class ImplicitSurface(nn.Module):
         self.encoder = MobileUNet(NUM_INPUT_CHANNELS, config.feature_channels, config.widths, config.blocks,
                                   config.expansion, config.decoder_width, coord_channels=True)
         d_in = config.feature_channels + 1 + (PRIOR_CHANNELS.stop - PRIOR_CHANNELS.start)
-        layers, d = [], 0
-        for w in config.mlp_widths:
-            layers.append(nn.Linear(d + d_in, w))
-            d = w
-        self.hidden = nn.ModuleList(layers)
-        self.out = nn.Linear(d, 1)
+        widths = config.mlp_widths
+        # PIFu's decoder: every hidden layer after the first sees the decoder's input again.
+        self.hidden = nn.ModuleList([nn.Linear(d_in, widths[0])] +
+                                    [nn.Linear(w_prev + d_in, w) for w_prev, w in zip(widths[:-1], widths[1:])])
+        self.out = nn.Linear(widths[-1], 1)
         # A zero last layer: the untrained network predicts the coarse garment (module docstring).
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
@@ -326,8 +332,8 @@ class ImplicitSurface(nn.Module):
         """(B, C, S, S) feature maps + (B, N, 7) points -> (B, N) occupancy logits."""
         pts = self.point_input(points)
         x = torch.cat([sample_features(features, pts[..., 0:2]), pts[..., 2:3], pts[..., PRIOR_CHANNELS]], -1)
-        h = x.new_zeros(x.shape[:-1] + (0,))
-        for layer in self.hidden:
+        h = F.relu(self.hidden[0](x))
+        for layer in self.hidden[1:]:
             h = F.relu(layer(torch.cat([h, x], -1)))
         logits = self.out(h)[..., 0]
         if self.config.use_coarse_prior:

@@ -196,7 +196,8 @@ def extract_surface(model: ImplicitSurface, view: ImplicitView, coarse_mesh: Tri
     """M_I of a trained :class:`~garverse.models.implicit.ImplicitSurface` on one image
     (``view``: ``models.implicit.implicit_view``), the network evaluated only within ``band_m``
     (metres) of the posed coarse garment ``coarse_mesh`` M_P (world, metres, open) on a
-    ``voxel_m`` grid; ``band_m = math.inf`` for the dense evaluation. The image is encoded once."""
+    ``voxel_m`` grid; ``band_m = math.inf`` for the dense evaluation. The image is encoded once;
+    the model is put in eval mode."""
     import torch
 
     model.eval()
