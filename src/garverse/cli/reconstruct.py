@@ -1,4 +1,6 @@
-"""``garverse reconstruct PHOTO [PHOTO ...|DIR] --out DIR``: coarse 3D garments from photos."""
+"""``garverse reconstruct PHOTO [PHOTO ...|DIR] --out DIR``: 3D garments from photos.
+
+The fine level by default (when its networks are available), ``--level coarse`` for the quick one."""
 
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff", ".bmp")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("reconstruct", help="photo(s) -> coarse 3D garments on the fitted body",
+    p = subparsers.add_parser("reconstruct", help="photo(s) -> 3D garments on the fitted body",
                               description=__doc__.splitlines()[0])
     p.add_argument("photos", nargs="+", help="photos, or directories of photos")
     p.add_argument("--out", required=True,
@@ -34,6 +36,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--coarse-model", default="shipped",
                    help="coarse estimator checkpoint (garverse train coarse); 'shipped' (default): the shipped "
                         "estimator; 'none': each category's mean garment, fitted to the masks")
+    p.add_argument("--level", choices=("fine", "coarse"), default="fine",
+                   help="fine (default): refine each coarse garment with the fine-level networks when they are "
+                        "available (else the coarse level, the reason in report.json); coarse: stop at the "
+                        "coarse level")
+    for kind, train in (("normal", "normals"), ("implicit", "implicit"), ("boundary", "boundary")):
+        p.add_argument(f"--{kind}-model", default="shipped",
+                       help=f"fine level: {kind} network checkpoint (garverse train {train}); 'shipped' (default): "
+                            f"the shipped one")
+    p.add_argument("--fine-voxel-mm", type=float, default=None,
+                   help="fine level: marching-cubes voxel side in mm (default: FineConfig.voxel_m); larger is faster")
     add_mask_arguments(p)
     p.set_defaults(run=run)
     return p
@@ -60,6 +72,7 @@ def photo_list(items: list[str]) -> list[Path]:
 def run(args) -> int:
     from garverse.core.compute import configure_threads
     from garverse.recon.reconstruct import ReconstructConfig, reconstruct_photo
+    from garverse.register.curve_targets import register_to_curves
 
     configure_threads()
     photos = photo_list(args.photos)
@@ -74,6 +87,13 @@ def run(args) -> int:
         base = dataclasses.replace(base, silhouette_fit=None)
     if args.max_side:
         base = dataclasses.replace(base, body=dataclasses.replace(base.body, max_side_px=args.max_side))
+    fine = dataclasses.replace(base.fine, normal_model=args.normal_model, implicit_model=args.implicit_model,
+                               boundary_model=args.boundary_model)
+    if args.fine_voxel_mm is not None:
+        if not args.fine_voxel_mm > 0:
+            raise ValueError(f"--fine-voxel-mm {args.fine_voxel_mm}: must be > 0")
+        fine = dataclasses.replace(fine, voxel_m=args.fine_voxel_mm / 1000.0)
+    base = dataclasses.replace(base, level=args.level, fine=fine)
     out_root = Path(args.out)
     rows, failed = [], 0
     for photo in photos:
@@ -85,7 +105,7 @@ def run(args) -> int:
             out = out_root / photo.stem / f"person_{person:02d}"
             try:
                 report = reconstruct_photo(photo, out, cfg, tuple(args.category) if args.category else None,
-                                           args.person_mask, args.mask)
+                                           args.person_mask, args.mask, registrar=register_to_curves)
             except (ValueError, OSError) as exc:
                 failed += 1
                 rows.append((photo.name, person, "failed", "", "", str(exc)))
@@ -95,7 +115,8 @@ def run(args) -> int:
                 people += list(range(1, report["num_people"]))
             garments = " ".join(f"{g['category']}({g['confidence']:.2f})" for g in report["garments"])
             ious = " ".join(f"{g['silhouette_iou']['visible']:.2f}" for g in report["garments"])
-            rows.append((photo.name, person, "ok", garments, ious, f"{report['timings_s']['total']:.1f} s"))
+            rows.append((photo.name, person, f"ok ({report['level']})", garments, ious,
+                         f"{report['timings_s']['total']:.1f} s"))
             k += 1
     _print_summary(rows)
     return 2 if failed else 0

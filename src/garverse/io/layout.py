@@ -150,10 +150,13 @@ class ReconstructionFiles(_Files):
 
     @staticmethod
     def garment(category: str, kind: str) -> str:
-        """``<category>.ply`` / ``.obj`` / ``.glb`` (kind "ply", "obj", "glb") or
-        ``<category>_silhouette.png`` (kind "silhouette")."""
+        """``<category>.ply`` / ``.obj`` / ``.glb`` (kind "ply", "obj", "glb"),
+        ``<category>_silhouette.png`` (kind "silhouette") or, when the fine level ran, the coarse
+        garment it started from, ``<category>_coarse.ply`` (kind "coarse_ply")."""
         if kind == "silhouette":
             return f"{category}_silhouette.png"
+        if kind == "coarse_ply":
+            return f"{category}_coarse.ply"
         if kind not in ("ply", "obj", "glb"):
             raise ValueError(f"unknown garment file kind {kind!r}")
         return f"{category}.{kind}"

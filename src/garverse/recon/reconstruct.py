@@ -14,12 +14,17 @@ For the chosen person of a photo (``garverse body``'s fit and garment masks):
 4. **Silhouette fit** (beyond the paper, when ``garverse.recon.silhouette_fit`` is available and a
    PCA basis is known): the garment's coefficients and a small placement correction are refined so
    that its projection matches its visible / amodal masks.
+5. **Fine level** (``level="fine"``, the default; ``recon.fine``, paper §4.3-4.4): predicted normals,
+   the implicit fine surface about the posed coarse garment, predicted boundary curves, and the
+   registration of the coarse garment onto that surface, in the same template topology. Without
+   its models (or a registration function) every garment stays coarse, the reason recorded.
 
 Output per person (``io.layout.RECONSTRUCTION_FILES``, written atomically as one directory):
 ``<category>.ply/.obj`` (template topology), ``<category>.glb`` (skinned to the body's skeleton),
 ``body.glb``, ``overlay.png``, ``<category>_silhouette.png`` (visible silhouette at the photo's
-size, 0/255), ``views.png`` (front, side, back), ``report.json`` (categories and confidences,
-coefficients, body and camera, boundaries, timings, silhouette IoU).
+size, 0/255), ``views.png`` (front, side, back; coarse and fine side by side when the fine level
+ran), ``report.json`` (categories and confidences, coefficients, body and camera, boundaries,
+timings, silhouette IoU, the level reached); with the fine level also ``<category>_coarse.ply``.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from garverse.core.categories import category_spec, validate_category
 from garverse.core.mesh import TriMesh
 from garverse.recon.body_stage import (BodyStageConfig, BodyStageResult, camera_in_original_pixels, process_photo,
                                        resize_mask)
+from garverse.recon.fine import FineConfig, Registrar
 from garverse.recon.silhouette_fit import SilhouetteFitConfig
 from garverse.vision.categories import GarmentGuess, guess_categories
 from garverse.vision.parsed_masks import LAYER_ORDER
@@ -92,6 +98,11 @@ class ReconstructConfig:
     """Diffusion of the transferred skinning weights over the garment (as the dataset's)."""
     views_size: int = 320
     """Pixel size of each tile of views.png."""
+    level: Literal["fine", "coarse"] = "fine"
+    """``"fine"``: refine every coarse garment (``recon.fine``) when the fine models are available
+    (else the coarse level, with the reason in report.json); ``"coarse"``: stop at the coarse level."""
+    fine: FineConfig = field(default_factory=FineConfig)
+    """The fine level's models and settings."""
 
 
 @dataclass(frozen=True)
@@ -111,6 +122,10 @@ class ReconstructedGarment:
             coefficients then fitted to the silhouette) or the coarse model's path.
         fit: the silhouette fit's summary (IoUs before / after, translation, scale, seconds), or
             None when it was off or could not run (then ``fit_skipped`` says why).
+        level: "fine" when ``vertices_posed`` is the fine garment (``recon.fine``), else "coarse".
+        vertices_coarse: (V, 3) the posed coarse garment the fine one started from (fine level only).
+        fine: the fine level's record (``recon.fine.FineGarment.record``), or None.
+        fine_skipped: why the fine level did not run for this garment (None when it ran or was not asked).
     """
 
     guess: GarmentGuess
@@ -123,6 +138,10 @@ class ReconstructedGarment:
     source: str
     fit: dict | None = None
     fit_skipped: str | None = None
+    level: Literal["fine", "coarse"] = "coarse"
+    vertices_coarse: np.ndarray | None = None
+    fine: dict | None = None
+    fine_skipped: str | None = None
 
 
 @dataclass
@@ -136,6 +155,8 @@ class PersonReconstruction:
     rest_bone_frames: np.ndarray
     bone_transforms: np.ndarray
     timings_s: dict
+    fine_skipped: str | None = None
+    """Why no garment reached the fine level when it was asked for (models missing...), else None."""
 
 
 def _guesses(res: BodyStageResult, categories: tuple[str, ...] | None) -> list[GarmentGuess]:
@@ -344,14 +365,24 @@ def overlay_image(rec: PersonReconstruction, labels: np.ndarray) -> np.ndarray:
 
 
 def views_image(rec: PersonReconstruction, size: int) -> np.ndarray:
-    """Garments on the body from the front, the subject's left side and the back."""
+    """Garments on the body from the front, the subject's left side and the back; when a garment
+    reached the fine level, each view shows the coarse garments and the fine ones side by side."""
     from garverse.body.anny_body import get_body
     from garverse.render.preview import contact_sheet, render_mesh_thumbnail
 
-    meshes = [(TriMesh(rec.body_vertices_posed, get_body().faces), BODY_COLOUR)]
-    meshes += [(TriMesh(g.vertices_posed, g.faces), CATEGORY_COLOURS[g.guess.category]) for g in rec.garments]
-    tiles = [render_mesh_thumbnail(meshes, view=v, size=size) for v in ("front", "left", "back")]
-    return contact_sheet(tiles, ["front", "side (left)", "back"], cols=3)
+    body = [(TriMesh(rec.body_vertices_posed, get_body().faces), BODY_COLOUR)]
+    fine = body + [(TriMesh(g.vertices_posed, g.faces), CATEGORY_COLOURS[g.guess.category]) for g in rec.garments]
+    views = (("front", "front"), ("left", "side (left)"), ("back", "back"))
+    if all(g.vertices_coarse is None for g in rec.garments):
+        return contact_sheet([render_mesh_thumbnail(fine, view=v, size=size) for v, _ in views],
+                             [label for _, label in views], cols=3)
+    coarse = body + [(TriMesh(g.vertices_posed if g.vertices_coarse is None else g.vertices_coarse, g.faces),
+                      CATEGORY_COLOURS[g.guess.category]) for g in rec.garments]
+    tiles, labels = [], []
+    for v, label in views:
+        tiles += [render_mesh_thumbnail(coarse, view=v, size=size), render_mesh_thumbnail(fine, view=v, size=size)]
+        labels += [f"{label}: coarse", f"{label}: fine"]
+    return contact_sheet(tiles, labels, cols=6)
 
 
 def write_person(rec: PersonReconstruction, out_dir: str | os.PathLike, config: ReconstructConfig,
@@ -385,6 +416,8 @@ def write_person(rec: PersonReconstruction, out_dir: str | os.PathLike, config: 
         "mask_layout": res.masks.layout, "unseen_garment_regions": list(res.masks.unseen),
         "body": {"params": res.fit.params.to_dict(), "unseen_keypoints": res.fit.unseen_keypoints},
         "camera_original_px": camera.to_dict(),
+        "level": "fine" if any(g.level == "fine" for g in rec.garments) else "coarse",
+        "fine_skipped": rec.fine_skipped,
         "garments": [],
         "timings_s": {**{k: round(v, 4) for k, v in res.timings_s.items()},
                       **{k: round(v, 4) for k, v in rec.timings_s.items()}},
@@ -398,6 +431,10 @@ def write_person(rec: PersonReconstruction, out_dir: str | os.PathLike, config: 
             mesh = TriMesh(g.vertices_posed, g.faces)
             write_mesh(tmp / F.garment(c, "ply"), mesh)
             write_mesh(tmp / F.garment(c, "obj"), mesh)
+            kinds = ("ply", "obj", "glb", "silhouette")
+            if g.vertices_coarse is not None:  # the fine level ran: keep the coarse garment it started from
+                write_mesh(tmp / F.garment(c, "coarse_ply"), TriMesh(g.vertices_coarse, g.faces))
+                kinds += ("coarse_ply",)
             write_skinned_glb(tmp / F.garment(c, "glb"), g.vertices_rest, g.faces, g.skin_weights, body.bone_labels,
                               body.bone_parents, rec.rest_bone_frames, rec.bone_transforms, c,
                               (*CATEGORY_COLOURS[g.guess.category], 1.0))
@@ -411,7 +448,8 @@ def write_person(rec: PersonReconstruction, out_dir: str | os.PathLike, config: 
                 "coefficients": None if g.coefficients is None else [float(a) for a in g.coefficients],
                 "silhouette_iou": {k2: round(v, 4) for k2, v in ious[k].items()},
                 "silhouette_fit": g.fit, "silhouette_fit_skipped": g.fit_skipped,
-                "files": {kind: F.garment(c, kind) for kind in ("ply", "obj", "glb", "silhouette")},
+                "level": g.level, "fine": g.fine, "fine_skipped": g.fine_skipped,
+                "files": {kind: F.garment(c, kind) for kind in kinds},
                 "boundaries": {b.name: b.vertex_indices.tolist() for b in tmpl.boundaries},
             })
         write_png(tmp / F.overlay, overlay)
@@ -426,9 +464,13 @@ def write_person(rec: PersonReconstruction, out_dir: str | os.PathLike, config: 
 
 def reconstruct_photo(photo: str | os.PathLike, out_dir: str | os.PathLike,
                       config: ReconstructConfig = ReconstructConfig(), categories: tuple[str, ...] | None = None,
-                      person_mask_path: str | None = None, garment_mask_path: str | None = None) -> dict:
-    """Photo -> one person's coarse garments written to ``out_dir``; returns the report. Raises
-    ``ValueError`` / ``OSError`` subclasses on bad input, before anything is written."""
+                      person_mask_path: str | None = None, garment_mask_path: str | None = None,
+                      registrar: Registrar | None = None) -> dict:
+    """Photo -> one person's garments (coarse, then fine when ``config.level`` asks and the fine
+    models load) written to ``out_dir``; returns the report. ``registrar``: the fine level's
+    registration, ``garverse.register.curve_targets.register_to_curves`` (a stage this one may not import; without
+    it the fine level is skipped, with the reason). Raises ``ValueError`` / ``OSError`` subclasses
+    on bad input, before anything is written."""
     for c in categories or ():
         validate_category(c)
     t0 = time.perf_counter()
@@ -437,6 +479,10 @@ def reconstruct_photo(photo: str | os.PathLike, out_dir: str | os.PathLike,
     if not rec.garments:
         raise ValueError(f"{photo}: no garment found in the garment masks (layout {res.masks.layout}); "
                          f"give --category or --mask")
+    if config.level == "fine":
+        from garverse.recon.fine import refine_person
+
+        rec = refine_person(rec, config.fine, registrar)
     return write_person(rec, out_dir, config, photo, t0)
 
 

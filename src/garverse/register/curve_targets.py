@@ -1,0 +1,49 @@
+"""Registration with a curve target per boundary, in plain arrays: the entry the fine level of
+``garverse reconstruct`` uses (``recon.fine.Registrar``; that stage may not import this one, so the
+CLI hands it :func:`register_to_curves`)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal, Mapping, Sequence, get_args
+
+import numpy as np
+
+from garverse.core.categories import Category
+from garverse.core.garment import BoundaryLoop
+from garverse.core.mesh import TriMesh
+from garverse.register.boundary import BoundaryTarget
+from garverse.register.config import RegistrationConfig, registration_config
+from garverse.register.pipeline import RegistrationResult, register_garment
+
+#: How much of a category's schedule runs: ``"full"`` all of it; ``"quick"`` a third of the strip
+#: fit's Adam steps, at most 3 linear iterations per stiffness stage and a quarter of the polish
+#: (tests and previews: a few times faster, looser).
+RegistrationPreset = Literal["full", "quick"]
+
+
+def registration_preset(category: Category | str, preset: RegistrationPreset = "full") -> RegistrationConfig:
+    """``registration_config(category)`` as it is (``"full"``) or shortened (``"quick"``)."""
+    base = registration_config(category)
+    if preset == "full":
+        return base
+    if preset != "quick":
+        raise ValueError(f"unknown registration preset {preset!r} (expected one of {get_args(RegistrationPreset)})")
+    b, n = base.boundary, base.nicp
+    stages = tuple(dataclasses.replace(s, max_iterations=min(s.max_iterations, 3)) for s in n.stages)
+    return dataclasses.replace(base, boundary=dataclasses.replace(b, num_iterations=max(1, b.num_iterations // 3)),
+                               nicp=dataclasses.replace(n, stages=stages, polish_iterations=n.polish_iterations // 4))
+
+
+def register_to_curves(coarse: TriMesh, boundaries: Sequence[BoundaryLoop], target: TriMesh,
+                       curves: Mapping[str, np.ndarray], category: str,
+                       preset: RegistrationPreset = "full") -> RegistrationResult:
+    """``register_garment`` of a coarse garment (template topology, its ``boundaries``) onto
+    ``target`` (same frame, metres) with one ``"curve"`` target per boundary (``curves``: name ->
+    (K, 3) points), under :func:`registration_preset` ``(category, preset)``. Raises
+    ``RegistrationInputError`` (a ``ValueError``) as ``register_garment`` does."""
+    targets = {n: BoundaryTarget(n, np.asarray(c, dtype=np.float64), "curve") for n, c in curves.items()}
+    return register_garment(coarse, target, targets, registration_preset(category, preset), boundaries)
+
+
+__all__ = ["RegistrationPreset", "register_to_curves", "registration_preset"]
