@@ -47,7 +47,7 @@ def test_view(mini_synth_run):
     """(render view, ground-truth posed coarse garment M_P, category) of the mini synthesis's first test item."""
     from garverse.io.render_view import read_render_view
     from garverse.io.synth_items import read_synth_index
-    from garverse.train.implicit import posed_coarse_garment
+    from garverse.train.fine_data import posed_coarse_garment
 
     root, _ = mini_synth_run
     index = read_synth_index(root)

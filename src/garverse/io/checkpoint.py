@@ -161,10 +161,16 @@ def load_module(path: str | os.PathLike, config_cls: type[T], build, device: str
     Raises :class:`CheckpointError` as :func:`load_checkpoint` does, and when the tensors do not fit
     the module the config builds."""
     state_dict, config, metadata = load_checkpoint(path, config_cls, device)
+    return build_module(path, state_dict, config, build, device), config, metadata
+
+
+def build_module(path: str | os.PathLike, state_dict: Mapping[str, Any], config: Any, build, device: str = "cpu"):
+    """``build(config)`` on ``device`` with ``state_dict`` loaded strictly, in eval mode
+    (:class:`CheckpointError` naming ``path`` when the tensors do not fit)."""
     module = build(config).to(device)
     try:
         module.load_state_dict(state_dict, strict=True)
     except RuntimeError as exc:
         raise CheckpointError(f"{path}: tensors do not fit the saved config: {exc}") from exc
     module.eval()
-    return module, config, metadata
+    return module

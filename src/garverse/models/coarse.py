@@ -441,7 +441,7 @@ def load_coarse_estimator(path: str | os.PathLike, device: str = "cpu",
     have the recorded digest. Raises ``garverse.io.checkpoint.CheckpointError`` (a ``ValueError``)
     naming the file when it is missing, damaged, not a coarse estimator, or its PCA files differ."""
     from garverse.garment.pca import shipped_pca_dir
-    from garverse.io.checkpoint import CheckpointError, load_checkpoint
+    from garverse.io.checkpoint import CheckpointError, build_module, load_checkpoint
 
     state_dict, config, metadata = load_checkpoint(path, CoarseEstimatorConfig, device)
     external = metadata.get("external_pca") or {}
@@ -459,10 +459,5 @@ def load_coarse_estimator(path: str | os.PathLike, device: str = "cpu",
             m = GarmentPCA.load(f)
             state_dict[f"pca.{cat}.mean"] = torch.as_tensor(m.mean, dtype=torch.float32, device=device)
             state_dict[f"pca.{cat}.components"] = torch.as_tensor(m.components, dtype=torch.float32, device=device)
-    model = CoarseEstimator(config).to(device)
-    try:
-        model.load_state_dict(state_dict, strict=True)
-    except RuntimeError as exc:
-        raise CheckpointError(f"{path}: tensors do not fit the saved config: {exc}") from exc
-    model.eval()
+    model = build_module(path, state_dict, config, CoarseEstimator, device)
     return LoadedCoarseEstimator(model, config, model.pca_models())

@@ -50,14 +50,13 @@ from torch.nn import functional as F
 
 from garverse.core.categories import category_spec
 from garverse.io.config_dict import dataclass_to_dict
-from garverse.io.render_view import read_render_view
-from garverse.io.synth_items import FineItem, SynthIndex, read_synth_index
+from garverse.io.synth_items import FineItem, SynthIndex
 from garverse.models.boundary import (MAX_BOUNDARIES, OCCUPANCY_THRESHOLD, BoundaryCurveConfig, BoundaryInputs,
                                       BoundaryPredictor, BoundaryPredictorConfig, boundary_curves, boundary_mask,
                                       bounding_cube, cloud_features, cylinder_occupancy, image_input,
                                       occupancy_function, polyline_closest)
-from garverse.models.coarse import crop_box
 from garverse.train.coarse import CoarseAugment, augment_channels
+from garverse.train.fine_data import BodyCache, cropped_views, open_synthesis, posed_coarse_garment, split_items
 from garverse.train.loop import SHIP, SMOKE, LrSchedule, TrainConfig, TrainResult, check_out_dir, seed_everything, train
 
 log = logging.getLogger(__name__)
@@ -203,40 +202,8 @@ def sample_queries(gt_loops, coarse_loops, gt_vertices: np.ndarray, faces: np.nd
     return pool[rng.permutation(len(pool))]
 
 
-class _BodyCache:
-    """Rebuilt bodies (rest context, bone transforms), keyed by the exact body parameters: the fine
-    items drawing one deformation item share its body, ~1 s to rebuild."""
-
-    def __init__(self) -> None:
-        self._cache: dict[bytes, tuple] = {}
-
-    def get(self, item: FineItem) -> tuple:
-        from garverse.body.anny_body import get_body
-        from garverse.garment.bodyfit import body_context
-
-        b = item.body
-        key = b.phenotypes.numpy().tobytes() + b.pose_rotvec.numpy().tobytes() + b.translation.numpy().tobytes()
-        if key not in self._cache:
-            ctx = body_context(b.phenotypes[0].double().numpy())
-            with torch.no_grad():
-                bone_t = get_body().forward(b).bone_transforms[0]
-            self._cache[key] = (ctx, bone_t)
-        return self._cache[key]
-
-
-def posed_coarse_garment(item: FineItem, smooth_iterations: int, bodies: _BodyCache | None = None) -> np.ndarray:
-    """(V, 3) float64 the item's M_C carried to its body and posed (no deformation offsets), pushed
-    out of the posed body: the coarse garment the predictor conditions on (module docstring)."""
-    from garverse.garment.posing import pose_garment, resolve_collisions
-
-    ctx, bone_t = (bodies or _BodyCache()).get(item)
-    faces = item.garment_coarse_tpose.faces
-    v = pose_garment(item.garment_coarse_tpose.vertices, faces, ctx, bone_t, None, smooth_iterations)
-    return resolve_collisions(v, item.body_posed.vertices, item.body_posed.faces)
-
-
 def make_boundary_item(item: FineItem, model: BoundaryPredictorConfig, sampling: QuerySampling,
-                       smooth_iterations: int, seed: int, bodies: _BodyCache | None = None) -> BoundaryItem:
+                       smooth_iterations: int, seed: int, bodies: BodyCache | None = None) -> BoundaryItem:
     """The per-item data of one fine item (:class:`BoundaryItem`), seeded by (seed, class id, index)."""
     from garverse.garment.templates import get_template
 
@@ -246,7 +213,7 @@ def make_boundary_item(item: FineItem, model: BoundaryPredictorConfig, sampling:
     if names != spec.boundaries:
         raise ValueError(f"{item.category}: template boundaries {names} differ from the spec's {spec.boundaries}")
     rng = np.random.default_rng([seed, spec.class_id, item.index])
-    coarse = posed_coarse_garment(item, smooth_iterations, bodies)
+    coarse = posed_coarse_garment(item, smooth_iterations, bodies).vertices
     gt = item.garment_posed.vertices
     faces = item.garment_posed.faces
     gt_loops = tuple(gt[b.vertex_indices] for b in template.boundaries)
@@ -325,35 +292,26 @@ def load_boundary_dataset(index: SynthIndex, split: Literal["train", "test"], mo
                           sampling: QuerySampling, augment: CoarseAugment, seed: int) -> BoundaryDataset:
     """Samples of ``split`` of every category of the synthesis (views with an empty amodal mask skipped)."""
     smooth = int(index.config.get("skin_smoothing_iterations", 10))
-    bodies = _BodyCache()
+    bodies = BodyCache()
     items, views = [], []
     t0 = time.perf_counter()
-    for cat in index.categories:
-        for i in getattr(index.split[cat], split):
-            item_dir = index.item_dir("fine", cat, i)
-            fine = index.read_item("fine", cat, i)
-            kept = []
-            for v in fine.views:
-                view = read_render_view(item_dir / v)
-                try:
-                    box = crop_box(view.mask_amodal, model.crop_margin)
-                except ValueError:
-                    log.warning("%s: empty amodal mask, view skipped", item_dir / v)
-                    continue
-                image = image_input(view.image, view.mask_visible, view.mask_amodal, view.normals_garment_front,
-                                    view.normals_garment_back, box, model.input_size)
-                cam = view.camera
-                kept.append(BoundaryView(f"{cat}/{i:05d}/{v}", len(items), image.half(),
-                                         torch.tensor([box.x0, box.y0, box.side], dtype=torch.float32),
-                                         torch.as_tensor(cam.world_to_camera, dtype=torch.float32),
-                                         torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], dtype=torch.float32)))
-            if not kept:
-                continue
-            items.append(make_boundary_item(fine, model, sampling, smooth, seed, bodies))
-            views.extend(kept)
-            if len(items) % 50 == 0:
-                log.info("boundary data (%s): %d items, %d views, %.0f s", split, len(items), len(views),
-                         time.perf_counter() - t0)
+    for cat, i, item_dir, fine in split_items(index, split):
+        kept = []
+        for v, view, box in cropped_views(item_dir, fine.views, model.crop_margin):
+            image = image_input(view.image, view.mask_visible, view.mask_amodal, view.normals_garment_front,
+                                view.normals_garment_back, box, model.input_size)
+            cam = view.camera
+            kept.append(BoundaryView(f"{cat}/{i:05d}/{v}", len(items), image.half(),
+                                     torch.tensor([box.x0, box.y0, box.side], dtype=torch.float32),
+                                     torch.as_tensor(cam.world_to_camera, dtype=torch.float32),
+                                     torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], dtype=torch.float32)))
+        if not kept:
+            continue
+        items.append(make_boundary_item(fine, model, sampling, smooth, seed, bodies))
+        views.extend(kept)
+        if len(items) % 50 == 0:
+            log.info("boundary data (%s): %d items, %d views, %.0f s", split, len(items), len(views),
+                     time.perf_counter() - t0)
     log.info("boundary data (%s): %d items, %d views in %.1f s", split, len(items), len(views),
              time.perf_counter() - t0)
     return BoundaryDataset(items, views, sampling, augment, seed)
@@ -437,9 +395,7 @@ def train_boundary(data_dir: str | os.PathLike, out_dir: str | os.PathLike, conf
     ``ValueError`` before anything is written."""
     check_out_dir(out_dir, resume)
     data_dir = Path(data_dir)
-    if not data_dir.is_dir():
-        raise ValueError(f"{data_dir}: no such synthesis directory")
-    index = read_synth_index(data_dir)
+    index, _ = open_synthesis(data_dir)
     seed = config.train.seed
     t0 = time.perf_counter()
     train_set = load_boundary_dataset(index, "train", config.model, config.queries, config.augment, seed)

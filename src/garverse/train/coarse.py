@@ -50,9 +50,10 @@ from garverse.garment.pca import GarmentPCA
 from garverse.io.config_dict import dataclass_to_dict
 from garverse.io.layout import pca_file
 from garverse.io.render_view import read_render_view
-from garverse.io.synth_items import SynthIndex, read_synth_index
+from garverse.io.synth_items import SynthIndex
 from garverse.models.coarse import (CoarseEstimator, CoarseEstimatorConfig, CoarseSource, CropBox, coarse_source,
                                     crop_box, sample_source)
+from garverse.train.fine_data import open_synthesis
 from garverse.train.loop import SHIP, SMOKE, TrainConfig, TrainResult, check_out_dir, seed_everything, train
 
 log = logging.getLogger(__name__)
@@ -335,14 +336,7 @@ def prepare_coarse_training(data_dir: str | os.PathLike, config: CoarseTrainConf
     """Read the synthesis at ``data_dir`` into training and validation sets (``ValueError`` naming
     what is missing: the directory, its manifest, a category, a PCA model, render views)."""
     data_dir = Path(data_dir)
-    if not data_dir.is_dir():
-        raise ValueError(f"{data_dir}: no such synthesis directory")
-    index = read_synth_index(data_dir)
-    categories = config.categories or index.categories
-    missing = sorted(set(categories) - set(index.categories))
-    if missing:
-        raise ValueError(f"{data_dir}: the synthesis has no {', '.join(missing)} "
-                         f"(it has {', '.join(index.categories)})")
+    index, categories = open_synthesis(data_dir, config.categories)
     categories = sorted(categories, key=lambda c: category_spec(c).class_id)
     pca_models = load_pca_models(index, categories)
     scales = coefficient_scales(index, pca_models)

@@ -62,12 +62,12 @@ from garverse.geometry.closing import cap_holes
 from garverse.geometry.metrics import inside_mask
 from garverse.geometry.sampling import sample_surface
 from garverse.io.config_dict import dataclass_to_dict
-from garverse.io.render_view import read_render_view
-from garverse.io.synth_items import FineItem, SynthIndex, read_synth_index
-from garverse.models.coarse import CoarseSource, CropBox, crop_box, sample_source
+from garverse.io.synth_items import FineItem, SynthIndex
+from garverse.models.coarse import CoarseSource, CropBox, sample_source
 from garverse.models.implicit import (SDF_CHANNEL, CoarsePrior, ImplicitSurface, ImplicitSurfaceConfig, coarse_prior,
                                       depth_reference_m, implicit_source, query_features)
 from garverse.train.coarse import CoarseAugment, augment_channels
+from garverse.train.fine_data import BodyCache, cropped_views, open_synthesis, posed_coarse_garment, split_items
 from garverse.train.loop import SHIP, SMOKE, LrSchedule, TrainConfig, TrainResult, check_out_dir, seed_everything, train
 
 log = logging.getLogger(__name__)
@@ -132,21 +132,6 @@ IMPLICIT_PRESETS: dict[str, ImplicitTrainConfig] = {
 
 
 # --- per-item geometry ---------------------------------------------------------------------------
-
-
-def posed_coarse_garment(item: FineItem, smooth_iterations: int) -> TriMesh:
-    """M_P of a fine item: its T-posed coarse garment M_C posed on its body (module docstring),
-    world frame, metres, M_C's topology."""
-    from garverse.body.anny_body import get_body
-    from garverse.garment.bodyfit import body_context
-    from garverse.garment.posing import pose_garment, resolve_collisions
-
-    with torch.no_grad():
-        state = get_body().forward(item.body)
-    ctx = body_context(item.body.phenotypes[0].double().numpy())
-    m_c = item.garment_coarse_tpose
-    posed = pose_garment(m_c.vertices, m_c.faces, ctx, state.bone_transforms[0], None, smooth_iterations)
-    return TriMesh(resolve_collisions(posed, item.body_posed.vertices, item.body_posed.faces), m_c.faces)
 
 
 @dataclass(frozen=True, eq=False)
@@ -255,9 +240,9 @@ class ImplicitDataset(torch.utils.data.Dataset):
 
 
 def prepare_item(item: FineItem, smooth_iterations: int, sampling: ImplicitSampling,
-                 rng: np.random.Generator) -> tuple[TriMesh, QueryPoints]:
+                 rng: np.random.Generator, bodies: BodyCache | None = None) -> tuple[TriMesh, QueryPoints]:
     """(M_P, the query points) of one fine item."""
-    coarse = posed_coarse_garment(item, smooth_iterations)
+    coarse = posed_coarse_garment(item, smooth_iterations, bodies)
     return coarse, sample_query_points(item.garment_posed, coarse, sampling, rng)
 
 
@@ -269,31 +254,23 @@ def load_implicit_dataset(index: SynthIndex, split: Literal["train", "test"], ca
     smooth = int(index.config.get("skin_smoothing_iterations", 10))
     views, items = [], []
     size = config.input_size
-    for cat in categories:
-        for i in getattr(index.split[cat], split):
-            item_dir = index.item_dir("fine", cat, i)
-            item = index.read_item("fine", cat, i)
-            if not item.views:
-                log.warning("%s: fine item without render views, skipped", item_dir)
-                continue
-            rng = np.random.default_rng([seed, category_spec(cat).class_id, i])
-            coarse, pts = prepare_item(item, smooth, sampling, rng)
-            records = []
-            for vd in item.views:
-                view = read_render_view(item_dir / vd)
-                try:
-                    box = crop_box(view.mask_amodal, config.crop_margin)
-                except ValueError:
-                    log.warning("%s: empty amodal mask, view skipped", item_dir / vd)
-                    continue
-                src = implicit_source(view.image, view.mask_visible, view.mask_amodal, view.normals_garment_front,
-                                      view.normals_garment_back, box, size, augment.reach)
-                src = dataclasses.replace(src, channels=src.channels.half())
-                records.append(ViewRecord(src, box, view.camera, depth_reference_m(view.camera, coarse.vertices),
-                                          len(items), f"{cat}/{i:05d}/{vd}"))
-            if records:
-                views.extend(records)
-                items.append(pts)
+    bodies = BodyCache()
+    for cat, i, item_dir, item in split_items(index, split, categories):
+        if not item.views:
+            log.warning("%s: fine item without render views, skipped", item_dir)
+            continue
+        rng = np.random.default_rng([seed, category_spec(cat).class_id, i])
+        coarse, pts = prepare_item(item, smooth, sampling, rng, bodies)
+        records = []
+        for vd, view, box in cropped_views(item_dir, item.views, config.crop_margin):
+            src = implicit_source(view.image, view.mask_visible, view.mask_amodal, view.normals_garment_front,
+                                  view.normals_garment_back, box, size, augment.reach)
+            src = dataclasses.replace(src, channels=src.channels.half())
+            records.append(ViewRecord(src, box, view.camera, depth_reference_m(view.camera, coarse.vertices),
+                                      len(items), f"{cat}/{i:05d}/{vd}"))
+        if records:
+            views.extend(records)
+            items.append(pts)
     return ImplicitDataset(views, items, size, sampling.points_per_sample, augment, seed)
 
 
@@ -349,13 +326,7 @@ def train_implicit(data_dir: str | os.PathLike, out_dir: str | os.PathLike, conf
     ``train.loop.train``). Bad input raises ``ValueError`` before anything is written."""
     check_out_dir(out_dir, resume)
     data_dir = Path(data_dir)
-    if not data_dir.is_dir():
-        raise ValueError(f"{data_dir}: no such synthesis directory")
-    index = read_synth_index(data_dir)
-    categories = config.categories or index.categories
-    missing = sorted(set(categories) - set(index.categories))
-    if missing:
-        raise ValueError(f"{data_dir}: the synthesis has no {', '.join(missing)} (it has {', '.join(index.categories)})")
+    index, categories = open_synthesis(data_dir, config.categories)
     categories = tuple(sorted(categories, key=lambda c: category_spec(c).class_id))
     seed = config.train.seed
     t0 = time.perf_counter()

@@ -34,11 +34,11 @@ import numpy as np
 import torch
 
 from garverse.io.config_dict import dataclass_to_dict
-from garverse.io.render_view import read_render_view
-from garverse.io.synth_items import SynthIndex, read_synth_index
-from garverse.models.coarse import CoarseSource, CropBox, coarse_source, crop_box, sample_source, window_source
+from garverse.io.synth_items import SynthIndex
+from garverse.models.coarse import CoarseSource, CropBox, coarse_source, sample_source, window_source
 from garverse.models.normals import NormalEstimator, NormalEstimatorConfig, angular_error_deg
 from garverse.train.coarse import CoarseAugment, augment_channels
+from garverse.train.fine_data import cropped_views, open_synthesis, split_items
 from garverse.train.loop import SHIP, SMOKE, TrainConfig, TrainResult, check_out_dir, seed_everything, train
 
 log = logging.getLogger(__name__)
@@ -104,24 +104,16 @@ def load_normal_dataset(index: SynthIndex, split: Literal["train", "test"], conf
     """Samples of ``split`` of every category of the synthesis (views with an empty amodal mask skipped)."""
     inputs, targets, boxes, names = [], [], [], []
     size = config.input_size
-    for cat in index.categories:
-        for i in getattr(index.split[cat], split):
-            item_dir = index.item_dir("fine", cat, i)
-            for v in index.read_item("fine", cat, i).views:
-                view = read_render_view(item_dir / v)
-                try:
-                    box = crop_box(view.mask_amodal, config.crop_margin)
-                except ValueError:
-                    log.warning("%s: empty amodal mask, view skipped", item_dir / v)
-                    continue
-                inputs.append(coarse_source(view.image, view.mask_visible, view.mask_amodal, box, size, augment.reach))
-                maps = np.concatenate([np.moveaxis(view.normals_garment_front, -1, 0),
-                                       np.moveaxis(view.normals_garment_back, -1, 0),
-                                       view.mask_amodal[None]]).astype(np.float32)
-                targets.append(window_source(lambda src, maps=maps: maps[(slice(None),) + src], TARGET_CHANNELS,
-                                             view.mask_amodal.shape, box, size, augment.reach))
-                boxes.append(box)
-                names.append(f"{cat}/{i:05d}/{v}")
+    for cat, i, item_dir, item in split_items(index, split):
+        for v, view, box in cropped_views(item_dir, item.views, config.crop_margin):
+            inputs.append(coarse_source(view.image, view.mask_visible, view.mask_amodal, box, size, augment.reach))
+            maps = np.concatenate([np.moveaxis(view.normals_garment_front, -1, 0),
+                                   np.moveaxis(view.normals_garment_back, -1, 0),
+                                   view.mask_amodal[None]]).astype(np.float32)
+            targets.append(window_source(lambda src, maps=maps: maps[(slice(None),) + src], TARGET_CHANNELS,
+                                         view.mask_amodal.shape, box, size, augment.reach))
+            boxes.append(box)
+            names.append(f"{cat}/{i:05d}/{v}")
     return NormalDataset(inputs, targets, boxes, size, augment, seed, names)
 
 
@@ -171,9 +163,7 @@ def train_normals(data_dir: str | os.PathLike, out_dir: str | os.PathLike, confi
     input raises ``ValueError`` before anything is written."""
     check_out_dir(out_dir, resume)
     data_dir = Path(data_dir)
-    if not data_dir.is_dir():
-        raise ValueError(f"{data_dir}: no such synthesis directory")
-    index = read_synth_index(data_dir)
+    index, _ = open_synthesis(data_dir)
     seed = config.train.seed
     train_set = load_normal_dataset(index, "train", config.model, config.augment, seed)
     val_set = load_normal_dataset(index, "test", config.model, dataclasses.replace(config.augment, enabled=False),
