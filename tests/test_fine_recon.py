@@ -167,7 +167,7 @@ def test_a_boundary_with_too_few_curve_points_keeps_the_coarse_loop(smoke_models
     loops = {b.name: coarse.vertices[b.vertex_indices] for b in tmpl.boundaries}
     shifted = loops[first] + np.array([0.0, 0.0, 0.01])
 
-    def fake_curves(model, inputs, coarse_loops, config):
+    def scripted_curves(model, inputs, coarse_loops, config):
         assert list(coarse_loops) == [b.name for b in tmpl.boundaries]  # slot order
         out = {n: BoundaryCurve(n, np.zeros((2, 3)), np.zeros(2), np.zeros((2, 3)), 0.02) for n in coarse_loops}
         out[first] = BoundaryCurve(first, shifted, np.arange(len(shifted)), shifted, 1.0)
@@ -184,7 +184,7 @@ def test_a_boundary_with_too_few_curve_points_keeps_the_coarse_loop(smoke_models
         Result.mesh = mesh
         return Result()
 
-    monkeypatch.setattr(boundary_module, "predict_boundary_curves", fake_curves)
+    monkeypatch.setattr(boundary_module, "predict_boundary_curves", scripted_curves)
     cfg = _fast_config(smoke_models)
     fine = refine_garment(view.image, (view.mask_visible, view.mask_amodal), view.camera, coarse, cat,
                           load_fine_models(cfg, spy_registrar), cfg)
