@@ -10,6 +10,13 @@ top + coat; lower: pant + skirt; full: dress + coat), as listed in ``ccp/labels.
 predicted mask is the garment's visible silhouette (``<category>_silhouette.png``, original photo
 size). The category is counted right when it is the labelled category with the most pixels in its
 region. Photos where reconstruction fails count as IoU 0 for every labelled garment region.
+
+``--garment-masks labels`` is an oracle that isolates the 3D fit from the parser: the photo's CCP
+labels, as one-hot class probabilities in the parser's classes (``train.parser.ccp_class_lut``;
+unclear pixels as background), go through the parser's own reading (``read_garments``: presence,
+merges, amodal completion) in place of the network's output. Its IoU is what the coarse estimator,
+posing and silhouette fit reach with a perfect parser; the gap to the ``parser`` figure is the
+parser's (issue 11).
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=90, help="the first N val photos")
     ap.add_argument("--out", default="/tmp/garverse_bench_ccp")
     ap.add_argument("--no-fit", action="store_true")
-    ap.add_argument("--garment-masks", default="parser", choices=("parser", "grabcut"))
+    ap.add_argument("--garment-masks", default="parser", choices=("parser", "grabcut", "labels"))
     args = ap.parse_args()
     from garverse.core.compute import configure_threads
 
@@ -51,12 +58,17 @@ def main() -> None:
     cats = {c: np.asarray(v) for c, v in meta["garverse_categories"].items()}
     val = json.loads((CCP / "split.json").read_text())["val"][:args.limit]
     cfg = ReconstructConfig()
-    cfg = dataclasses.replace(cfg, body=dataclasses.replace(cfg.body, garment_masks=args.garment_masks))
+    oracle = {"labels": None}
+    if args.garment_masks == "labels":
+        _install_label_oracle(oracle)
+    cfg = dataclasses.replace(cfg, body=dataclasses.replace(
+        cfg.body, garment_masks="parser" if args.garment_masks == "labels" else args.garment_masks))
     if args.no_fit:
         cfg = dataclasses.replace(cfg, silhouette_fit=None)
     ious, right, rows, cat_ious = [], [], [], []
     for pid in val:
         labels = np.asarray(Image.open(CCP / "labels" / f"{pid}.png"))
+        oracle["labels"] = labels
         keep = ~np.isin(labels, cats["unclear"])
         n_person = max(int((labels != 0).sum()), 1)
         labelled = {c: np.isin(labels, cats[c]) for c in CATEGORIES}
@@ -101,6 +113,35 @@ def main() -> None:
     print(f"per-category IoU (each reconstructed garment against its category's labels; labelled garments "
           f"missed and garments the labels lack count 0): median {statistics.median(cat_ious):.3f}, "
           f"mean {statistics.mean(cat_ious):.3f} over {len(cat_ious)}")
+
+def _install_label_oracle(oracle: dict) -> None:
+    """Replace the body stage's parser masks by the read of ``oracle["labels"]`` (module docstring)."""
+    from PIL import Image
+
+    import garverse.recon.body_stage as body_stage
+    from garverse.body.keypoints import K
+    from garverse.core.visibility import LANDMARK_USABLE
+    from garverse.train.parser import ccp_class_lut, read_ccp
+    from garverse.vision.masks import lower_body_region
+    from garverse.vision.parsed_masks import masks_from_parsed, read_garments
+    from garverse.vision.parser import IGNORE_LABEL, PARSER_CLASSES
+
+    lut = ccp_class_lut(read_ccp(CCP))
+
+    def label_masks(rgb, person_mask, landmark_box, keypoints_uv, visibility, torso_mask_body, legs_mask_body,
+                    parser_model=None):
+        h, w = person_mask.shape
+        lab = lut[np.asarray(Image.fromarray(oracle["labels"]).resize((w, h), Image.NEAREST))]
+        lab[lab == IGNORE_LABEL] = 0
+        prob = np.eye(len(PARSER_CLASSES), dtype=np.float32)[lab].transpose(2, 0, 1)
+        lower_body, waist_row = lower_body_region(keypoints_uv, visibility, torso_mask_body, legs_mask_body)
+        # the labels are the whole person: the person mask only guards against a stray component
+        parsed = read_garments(prob, person_mask | (lab != 0), torso_mask_body, lower_body, waist_row)
+        hips_seen = min(visibility[K["left_hip"]], visibility[K["right_hip"]]) >= LANDMARK_USABLE
+        return masks_from_parsed(parsed, () if hips_seen else ("lower",))
+
+    body_stage.parser_masks = label_masks
+
 
 if __name__ == "__main__":
     main()

@@ -124,7 +124,9 @@ class CoarseTrainConfig:
 #: (the shipped estimator; docs/training.md).
 COARSE_PRESETS: dict[str, CoarseTrainConfig] = {
     "smoke": CoarseTrainConfig(train=SMOKE, model=CoarseEstimatorConfig(input_size=64, widths=(8, 16, 32, 64))),
-    "ship": CoarseTrainConfig(train=SHIP),
+    # 6,000 steps (60 epochs of the train synthesis's 1,600 views): 80 min on one contended thread,
+    # beside the normal estimator's run on the other core (docs/training.md, "Shipping")
+    "ship": CoarseTrainConfig(train=dataclasses.replace(SHIP, steps=6000)),
 }
 
 
