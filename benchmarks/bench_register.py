@@ -47,6 +47,8 @@ def main() -> None:
     ap.add_argument("--categories", default="skirt,dress,pant,top,coat", help="--protocol-templates: which")
     ap.add_argument("--cases", default=",".join(CASES), help="--protocol-templates: which cases, of " + ",".join(CASES))
     ap.add_argument("--json", default=None, help="also write the figures here")
+    ap.add_argument("--legacy", action="store_true",
+                    help="--protocol-templates: the settings before the issue-9 guards (legacy_registration_config)")
     ap.add_argument("--protocol-templates", action="store_true",
                     help="instead: the evaluation protocol on the real category templates (noise-free and realistic)")
     args = ap.parse_args()
@@ -146,7 +148,12 @@ def protocol_templates(args) -> None:
             spec = specs[spec_name]
             if drop:
                 spec = dataclasses.replace(spec, drop_regions=thin_part_drop_regions(gt, tpl, seed=1))
-            r = run_protocol(tpl, gt, spec, registration_config(cat), boundary_kind=kind, band_axis=axis).as_dict()
+            cfg = registration_config(cat)
+            if args.legacy:
+                from garverse.register import legacy_registration_config
+
+                cfg = legacy_registration_config(cfg)
+            r = run_protocol(tpl, gt, spec, cfg, boundary_kind=kind, band_axis=axis).as_dict()
             out[f"{cat}/{label}"] = r
             rim = "" if r["rim_error_median_mm"] is None else (
                 f"  rim {r['rim_error_median_mm']:.2f} mm, crease {100 * r['crease_fraction']:.0f}%")

@@ -40,11 +40,15 @@ class Similarity:
 MIN_SPREAD_RATIO = 1e-3
 
 
-def similarity_from_correspondences(source: np.ndarray, target: np.ndarray, with_scale: bool = True) -> Similarity:
+def similarity_from_correspondences(source: np.ndarray, target: np.ndarray, with_scale: bool = True,
+                                    scale_bounds: tuple[float, float] | None = None) -> Similarity:
     """Least-squares similarity (``with_scale``) or rigid motion mapping ``source`` onto ``target``.
 
     Args:
         source, target: (N, 3) float64 corresponding points (N >= 3, not collinear).
+        scale_bounds: (lo, hi) with 0 < lo <= hi: the scale is clamped into it. Umeyama's rotation does
+            not depend on the scale and the residual is a parabola in it, so the clamped scale with
+            the translation re-solved is the exact least-squares optimum under the bound.
     Returns:
         :class:`Similarity`; exact (to round-off) when ``target`` is a similarity image of ``source``.
     Raises:
@@ -67,4 +71,9 @@ def similarity_from_correspondences(source: np.ndarray, target: np.ndarray, with
     rot = (u * e) @ vt
     var_x = (xc ** 2).sum() / len(x)
     scale = float((d * e).sum() / var_x) if with_scale else 1.0
+    if with_scale and scale_bounds is not None:
+        lo, hi = scale_bounds
+        if not 0 < lo <= hi:
+            raise ValueError(f"scale bounds must satisfy 0 < lo <= hi, got {scale_bounds}")
+        scale = float(np.clip(scale, lo, hi))
     return Similarity(rot, my - scale * rot @ mx, scale)

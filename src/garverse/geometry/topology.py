@@ -198,6 +198,30 @@ def k_ring(faces: np.ndarray, num_vertices: int, seeds: np.ndarray, k: int) -> n
     return np.flatnonzero(mask)
 
 
+def ring_depths(faces: np.ndarray, num_vertices: int, seeds: np.ndarray, k: int) -> np.ndarray:
+    """(V,) int64 graph distance in edges from ``seeds`` (0 on the seeds) for vertices within ``k``
+    edges of them, -1 beyond: ring d of a boundary strip is the vertices at depth d."""
+    adj = vertex_adjacency(faces, num_vertices)
+    depth = -np.ones(num_vertices, dtype=np.int64)
+    depth[np.asarray(seeds, dtype=np.int64)] = 0
+    mask = depth == 0
+    for d in range(1, k + 1):
+        grown = mask | (adj @ mask.astype(np.float64) > 0)
+        if grown.sum() == mask.sum():
+            break
+        depth[grown & ~mask] = d
+        mask = grown
+    return depth
+
+
+def row_edges(edges: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """The (E', 2) edges of ``edges`` whose two vertices have the same non-negative ``depth`` (from
+    :func:`ring_depths`): the edges running *along* a boundary loop and its rings, not across them."""
+    e = np.asarray(edges, dtype=np.int64)
+    da, db = depth[e[:, 0]], depth[e[:, 1]]
+    return e[(da == db) & (da >= 0)]
+
+
 def uniform_laplacian(faces: np.ndarray, num_vertices: int) -> sp.csr_matrix:
     """L = I - D^-1 A (rows sum to 0); (L x)_i = x_i - mean of neighbours."""
     adj = vertex_adjacency(faces, num_vertices)

@@ -9,6 +9,7 @@ from garverse.register.config import (
     NicpConfig,
     NicpStage,
     RegistrationConfig,
+    legacy_registration_config,
     registration_config,
 )
 from garverse.register.nicp import NicpResult, nicp
@@ -25,6 +26,6 @@ __all__ = [
     "REGISTRATION_SCHEDULES", "BoundaryFitConfig", "BoundaryTarget", "NicpConfig", "NicpResult", "NicpStage",
     "RegistrationConfig", "RegistrationInputError", "RegistrationResult", "Similarity", "StripFit",
     "boundaries_from_topology", "check_mesh", "crop_to_cylinder", "estimate_band_axis", "fit_strip",
-    "match_boundary_targets", "nicp", "register_garment", "registration_config", "rim_curve_from_band",
+    "legacy_registration_config", "match_boundary_targets", "nicp", "register_garment", "registration_config", "rim_curve_from_band",
     "similarity_from_correspondences",
 ]

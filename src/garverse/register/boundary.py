@@ -10,6 +10,13 @@ is closed (holes were capped before computing occupancy), so inside the cylinder
 the garment and the cap, which meet at the boundary. Fitting the strip surface to the whole band
 pulls the loop into the cap (~11 mm median error on noise-free targets); fitting the loop to the
 crease between the two sheets pins it to the true edge.
+
+Openings of another size (issue 9): Chamfer alone lets a loop longer than its target curve fold back
+and forth along it (a frill). With ``BoundaryFitConfig.slide_init`` the strip starts from its loop laid
+along the target curve by arc length (:func:`slide_loop_onto_curve`, rings following by harmonic
+extension) and the regularisers are relative to that shape; the strip-row smoothness term
+(:class:`garverse.geometry.losses.RowSmoothness`, an addition to Eq. L_boundary) penalises zig-zags
+along the loop and its rings.
 """
 
 from __future__ import annotations
@@ -19,13 +26,16 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 import torch
 from scipy.spatial import cKDTree
 
 from garverse.core.garment import BoundaryLoop
 from garverse.core.mesh import TriMesh
-from garverse.geometry.losses import MeshRegularizer, chamfer_loss
+from garverse.geometry.losses import MeshRegularizer, RowSmoothness, chamfer_loss
 from garverse.geometry.sampling import resample_polyline, sample_surface
+from garverse.geometry.topology import ring_depths, row_edges, unique_edges, vertex_adjacency
 from garverse.register.config import BoundaryFitConfig
 
 log = logging.getLogger(__name__)
@@ -217,6 +227,85 @@ class StripFit:
     crease_fraction: float | None = None
 
 
+def _closed_arclength(p: np.ndarray) -> tuple[np.ndarray, float]:
+    """(n,) normalised arc length in [0, 1) of each vertex of the closed polyline ``p`` and its length."""
+    seg = np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1)
+    total = float(seg.sum())
+    return np.r_[0.0, np.cumsum(seg)[:-1]] / max(total, 1e-300), total
+
+
+def _curve_at(curve: np.ndarray, t_curve: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Points of the closed polyline ``curve`` (vertex arc lengths ``t_curve``) at arc lengths ``t``
+    (any shape, taken mod 1); linear along its edges."""
+    tc = np.r_[t_curve, 1.0]
+    cc = np.vstack([curve, curve[:1]])
+    tt = np.mod(t, 1.0).ravel()
+    return np.stack([np.interp(tt, tc, cc[:, i]) for i in range(3)], axis=-1).reshape(*np.shape(t), 3)
+
+
+def slide_loop_onto_curve(loop_points: np.ndarray, curve: np.ndarray, num_offsets: int = 256,
+                          smoothing_passes: int = 4) -> np.ndarray:
+    """(n, 3) points of the closed target polyline ``curve`` (m, 3), one per template loop vertex
+    (``loop_points`` (n, 3), ordered along the loop): vertex i goes to the curve point at the same
+    normalised arc length, ``curve(o + d t_i)``, with the direction d = +-1 and cyclic offset o of
+    least summed squared distance (a grid of ``num_offsets``, then a 32x finer one around the best).
+    Spacing follows the loop's own, scaled to the curve's length: a loop longer than its target
+    (an opening larger than the garment's) is shrunk evenly along it instead of folding over itself.
+    The curve's arc length is taken after ``smoothing_passes`` of (1, 2, 1) / 4 averaging along it, so
+    noise does not distort it; the returned points lie on ``curve`` itself."""
+    p = np.asarray(loop_points, dtype=np.float64)
+    q = np.asarray(curve, dtype=np.float64)
+    t_p, _ = _closed_arclength(p)
+    # the curve's arc length is measured on a smoothed copy: a noisy curve (a rim extracted from a
+    # band) zig-zags, which would inflate its length unevenly; the points stay on the curve itself
+    q_smooth = q
+    for _ in range(smoothing_passes):
+        q_smooth = 0.25 * (np.roll(q_smooth, 1, axis=0) + 2.0 * q_smooth + np.roll(q_smooth, -1, axis=0))
+    t_q, _ = _closed_arclength(q_smooth)
+    best = (np.inf, 0.0, 1.0)
+    for d in (1.0, -1.0):
+        o = np.arange(num_offsets) / num_offsets
+        cost = ((_curve_at(q, t_q, o[:, None] + d * t_p[None]) - p[None]) ** 2).sum(axis=(1, 2))
+        k = int(np.argmin(cost))
+        fine = o[k] + np.linspace(-1.0, 1.0, 65) / num_offsets
+        cost_f = ((_curve_at(q, t_q, fine[:, None] + d * t_p[None]) - p[None]) ** 2).sum(axis=(1, 2))
+        j = int(np.argmin(cost_f))
+        if cost_f[j] < best[0]:
+            best = (float(cost_f[j]), float(fine[j]), d)
+    _, o, d = best
+    return _curve_at(q, t_q, o + d * t_p)
+
+
+def _harmonic_extension(num_vertices: int, faces: np.ndarray, fixed: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(V, 3) field equal to ``values`` on ``fixed`` and harmonic (uniform weights) elsewhere, with
+    free (Neumann) outer boundaries: each ring moves like the loop next to it."""
+    adj = vertex_adjacency(faces, num_vertices).astype(np.float64)
+    lap = (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
+    out = np.zeros((num_vertices, 3))
+    out[fixed] = values
+    free = np.setdiff1d(np.arange(num_vertices), fixed)
+    if len(free):
+        a = lap[free][:, free].tocsc()
+        b = -lap[free][:, fixed] @ values
+        # a tiny diagonal keeps the system regular should a vertex have no path to the loop (a k-ring
+        # strip has none such)
+        a = a + sp.identity(len(free), format="csc") * 1e-12
+        out[free] = spla.splu(a).solve(b)
+    return out
+
+
+def is_ordered_loop(points: np.ndarray, num_neighbours: int = 8, min_fraction: float = 0.9) -> bool:
+    """Points look ordered along a closed loop: for at least ``min_fraction`` of them the next point is
+    one of their ``num_neighbours`` nearest (a polyline's successor is a near neighbour even where its
+    spacing varies, e.g. a coat opening's 1-6 cm edges; in a shuffled set it rarely is)."""
+    p = np.asarray(points, dtype=np.float64)
+    n = len(p)
+    if n < 4:
+        return n == 3
+    _, nn = cKDTree(p).query(p, k=min(num_neighbours + 1, n))
+    return bool((nn == np.roll(np.arange(n), -1)[:, None]).any(axis=1).mean() >= min_fraction)
+
+
 def _strip_submesh(faces: np.ndarray, strip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     inside = np.zeros(int(max(faces.max(), strip.max())) + 1, dtype=bool)
     inside[strip] = True
@@ -238,7 +327,17 @@ def fit_strip(vertices: np.ndarray, faces: np.ndarray, boundary: BoundaryLoop, t
     local, sub_faces = _strip_submesh(np.asarray(faces), strip)
     loop = local[boundary.vertex_indices]
     x0 = np.asarray(vertices, dtype=np.float64)[strip]
+    if config.slide_init and target.kind == "curve" and is_ordered_loop(target.points):
+        # opening-size mismatch (issue 9): start from the loop laid along the target curve by arc
+        # length, the rings following harmonically, and regularise relative to that shape, so a
+        # smaller target opening shrinks the strip evenly instead of crumpling it into a frill
+        slid = slide_loop_onto_curve(x0[loop], target.points)
+        x0 = x0 + _harmonic_extension(len(strip), sub_faces, loop, slid - x0[loop])
     reg = MeshRegularizer(x0, sub_faces)
+    rows = None
+    if config.row_smooth_weight > 0:
+        depth = ring_depths(sub_faces, len(strip), loop, len(strip))
+        rows = RowSmoothness(x0, row_edges(unique_edges(sub_faces), depth))
     y = torch.as_tensor(target.points)
     y_tree = cKDTree(target.points)
     x = torch.nn.Parameter(torch.as_tensor(x0.copy()))
@@ -265,6 +364,8 @@ def fit_strip(vertices: np.ndarray, faces: np.ndarray, boundary: BoundaryLoop, t
         c = c1 + c2
         loss = (config.chamfer_weight * c / reg.scale ** 2 + config.laplacian_weight * reg.laplacian(x)
                 + config.edge_weight * reg.edge(x) + config.normal_weight * reg.normal(x))
+        if rows is not None:
+            loss = loss + config.row_smooth_weight * rows(x)
         loss.backward()
         opt.step()
     log.debug("strip %s: chamfer %.3g after %d steps", boundary.name, float(c.detach()), config.num_iterations)

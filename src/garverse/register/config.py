@@ -39,6 +39,15 @@ class BoundaryFitConfig:
     """Band targets: ``"rim"`` extracts the boundary curve (the crease where the garment meets the
     cap of the closed target, :func:`garverse.register.boundary.rim_curve_from_band`) and fits the
     loop to it; ``"surface"`` fits the strip surface to the whole band (pulled into the cap)."""
+    slide_init: bool = True
+    """Curve targets (and rims): before the Adam steps, lay the loop along the target curve at equal
+    normalised arc length (best cyclic offset and direction,
+    :func:`garverse.register.boundary.slide_loop_onto_curve`), the rings following by harmonic
+    extension, and make the Laplacian / edge / normal terms relative to that shape. A target opening
+    smaller than the template's is then reached by an even shrink instead of a frill (issue 9)."""
+    row_smooth_weight: float = 1.0
+    """Weight of the strip-row smoothness term (:class:`garverse.geometry.losses.RowSmoothness`: the
+    Laplacian along the loop and each ring, relative to the start shape), against frills."""
     seed: int = 0
 
 
@@ -86,6 +95,32 @@ class NicpConfig:
     polish_laplacian_weight: float = 0.5
     polish_edge_weight: float = 0.5
     polish_normal_weight: float = 0.002
+    polish_orientation_weight: float = 0.0
+    """Orientation term of the polish (:func:`garverse.geometry.losses.orientation_penalty`): faces
+    turning more than arccos(``polish_orientation_margin``) away from their normal on the NICP's
+    start (the aligned coarse garment) are pushed back (issue 9: flipped faces). Off (0) by default:
+    at 1.0 it halved the faces flipped against the start on a raised-arm top (1.97 -> 1.03 %) but not
+    those flipped against the ground truth (2.12 -> 2.01 %), and cost p99 distance (2.7 -> 3.2 mm) and
+    a shorts hem strip (3.0 -> 5.8 mm p90): the flips left are where the drape turns cloth away from
+    the coarse start, which the term resists (docs/registration.md, "Hard cases")."""
+    polish_orientation_margin: float = 0.0
+    """cos of the turn (from the start's face normal) beyond which the orientation term acts."""
+    polish_coverage_weight: float = 1.0
+    """Target-to-template data term of the polish (the other direction of L_d): each target vertex
+    pulls its nearest template vertex outside the boundary strips (same distance and normal filters as
+    the data term) along the target normal, ``mean ((x_j - t) . n_t)^2 / s^2``, so the registration
+    reaches into concave parts the one-way term bridges over (issue 9: holes at the armpits, crotch).
+    Point-to-plane: a point-to-point pull bunched a shorts hem into ridges (6 % flipped faces).
+    0 = off."""
+    coverage_cap_distance: float = 0.01
+    """Target vertices this close (normalised units) to the fan cap of a boundary curve are not used by
+    the coverage term: a closed target's caps span the openings (an open coat front's cap spans the
+    whole front) and would pull the garment across them."""
+    polish_arap_weight: float = 0.0
+    """As-rigid-as-possible term of the polish (:meth:`garverse.geometry.losses.MeshRegularizer.arap`),
+    relative to the linear stages' result, against tears (issue 9). Off (0) by default: at 1.0 it left
+    the flipped faces of a long-sleeve top as they were (1.31 -> 1.29 %) at a Chamfer cost (0.84 ->
+    0.89 mm); the tears come from the linear stages, which the polish only refines."""
 
 
 @dataclass(frozen=True)
@@ -100,6 +135,19 @@ class RegistrationConfig:
     """Before NICP, move the whole template by the least-squares similarity (or rigid motion) that
     maps its boundary-strip vertices onto their fitted positions (the authors' code does this), then
     refit the strips from there. Skipped when the landmarks are collinear or fewer than 3."""
+    prealign_scale_tolerance: float = 1.25
+    """Scale guard of the similarity (issue 9): its scale is clamped to [rho / t, rho t], rho = the
+    ratio of the target boundary curves' total length to the template loops' (rotation and translation
+    re-solved at the clamped scale). A style far from the template (shorts from the full-length
+    trousers template) otherwise shrinks the whole template (0.29x), because the moved hems, not the
+    garment's size, set the landmarks' spread. 0 = off."""
+    strip_landmarks: Literal["strip", "loop"] = "loop"
+    """Which fitted strip vertices the NICP holds to their fitted positions (its landmark term L_b,
+    without a data term). ``"strip"``: the loop and its rings (the authors' code). ``"loop"``: the
+    loop only; the rings are ordinary vertices with the data term. The strip fit sees only the
+    boundary curve, so its rings are a guess of where the surface next to the boundary lies: a
+    T-shirt template's rings moved to a long sleeve's cuff stood 5-14 mm off the target when held,
+    and kept a short sleeve's or a collar band's shape (issue 9: cuffs, necklines standing up)."""
 
 
 _BASE = RegistrationConfig()
@@ -124,3 +172,13 @@ assert set(REGISTRATION_SCHEDULES) == set(get_args(RegistrationSchedule))
 def registration_config(category: Category | str) -> RegistrationConfig:
     """The registration config of ``category`` (the schedule its spec names)."""
     return REGISTRATION_SCHEDULES[category_spec(category).registration]
+
+
+def legacy_registration_config(config: RegistrationConfig) -> RegistrationConfig:
+    """``config`` with every issue-9 guard off: the registration as it was before them (same code path,
+    same results), for before/after figures (benchmarks/bench_register_hard.py) and tests."""
+    return dataclasses.replace(
+        config, prealign_scale_tolerance=0.0, strip_landmarks="strip",
+        boundary=dataclasses.replace(config.boundary, slide_init=False, row_smooth_weight=0.0),
+        nicp=dataclasses.replace(config.nicp, polish_orientation_weight=0.0, polish_coverage_weight=0.0,
+                                 polish_arap_weight=0.0))

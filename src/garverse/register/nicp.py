@@ -19,7 +19,11 @@ zero weight, which keeps K fixed. Trimesh's nricp_amberg refactorises every iter
 
 After the linear stages, a short Adam polish minimises the nonlinear L_nicp on vertex positions:
 point-to-surface data term, landmarks, and L_reg's Laplacian, edge and normal-consistency terms
-(the authors' code drops the normal term; we keep it).
+(the authors' code drops the normal term; we keep it). Issue 9 adds guards to the polish, none of
+them in the paper: the other direction of L_d, point-to-plane (target vertices pull their nearest
+template vertex along the target normal: coverage of concave parts the one-way term bridges, on by
+default), an orientation term (faces turned over relative to the start) and an ARAP term relative
+to the linear result (both off by default: measured, docs/registration.md "Hard cases").
 """
 
 from __future__ import annotations
@@ -31,9 +35,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
+from scipy.spatial import cKDTree
 
 from garverse.core.mesh import TriMesh
-from garverse.geometry.losses import MeshRegularizer
+from garverse.geometry.losses import MeshRegularizer, face_normals_torch, orientation_penalty
 from garverse.geometry.nearest import MeshProximity
 from garverse.geometry.normals import vertex_normals
 from garverse.geometry.topology import unique_edges
@@ -76,7 +81,8 @@ def _homogeneous_rows(v: np.ndarray) -> sp.csr_matrix:
 
 
 def nicp(template: TriMesh, target: TriMesh, landmark_indices: np.ndarray, landmark_positions: np.ndarray,
-         config: NicpConfig = NicpConfig(), data_mask: np.ndarray | None = None) -> NicpResult:
+         config: NicpConfig = NicpConfig(), data_mask: np.ndarray | None = None,
+         coverage_mask: np.ndarray | None = None, coverage_target_mask: np.ndarray | None = None) -> NicpResult:
     """Register ``template`` onto ``target`` (both in one frame, e.g. world metres).
 
     Args:
@@ -85,6 +91,11 @@ def nicp(template: TriMesh, target: TriMesh, landmark_indices: np.ndarray, landm
         landmark_indices: (L,) int64 template vertices with known targets (the boundary strips).
         landmark_positions: (L, 3) their target positions, same frame.
         data_mask: (V,) bool, vertices that get a data term; default: all but the landmarks.
+        coverage_mask: (V,) bool, vertices the polish's target -> template term may pull (default
+            ``data_mask``); the pipeline leaves out the boundary strips, whose nearest target points
+            include the caps of a closed target.
+        coverage_target_mask: (T,) bool, target vertices that term uses (default all); the pipeline
+            leaves out those on the caps of the openings (:func:`garverse.register.pipeline.near_caps`).
     Returns:
         :class:`NicpResult` in the input frame (no normalisation left over).
     """
@@ -140,16 +151,31 @@ def nicp(template: TriMesh, target: TriMesh, landmark_indices: np.ndarray, landm
         log.debug("nicp stage alpha=%g: %d iterations, mean distance %.4g", stage.stiffness, k, history[-1])
 
     if config.polish_iterations > 0:
-        x = _polish(x, template.faces, tgt, lm, u_l, data_mask, config, cos_min)
+        x = _polish(x, template.faces, tgt, lm, u_l, data_mask, config, cos_min, v0,
+                    data_mask if coverage_mask is None else np.asarray(coverage_mask, dtype=bool),
+                    None if coverage_target_mask is None else np.asarray(coverage_target_mask, dtype=bool))
     final = tgt.closest(x).distances[data_mask]
     return NicpResult(x * s + c, tuple(iters), float(final.mean() * s) if len(final) else 0.0, history)
 
 
 def _polish(x: np.ndarray, faces: np.ndarray, tgt: MeshProximity, lm: np.ndarray, u_l: np.ndarray,
-            data_mask: np.ndarray, config: NicpConfig, cos_min: float) -> np.ndarray:
+            data_mask: np.ndarray, config: NicpConfig, cos_min: float, start: np.ndarray,
+            coverage_mask: np.ndarray, coverage_target_mask: np.ndarray | None) -> np.ndarray:
     """Adam on vertex positions with the nonlinear L_nicp (normalised frame); L_reg relative to the
-    linear-stage result, so the polish refines detail without undoing the stiffness stages."""
+    linear-stage result, so the polish refines detail without undoing the stiffness stages. Guards
+    (issue 9): the target -> template (coverage) term, point-to-plane, over the ``coverage_mask``
+    vertices and the ``coverage_target_mask`` target vertices; the orientation term against faces
+    turned over relative to ``start`` (the aligned coarse garment, (V, 3) normalised); ARAP relative
+    to the linear-stage result."""
     reg = MeshRegularizer(x, faces)
+    faces_t = torch.as_tensor(np.asarray(faces, dtype=np.int64))
+    if config.polish_orientation_weight > 0:
+        normals_ref = face_normals_torch(torch.as_tensor(start), faces_t)
+    if config.polish_coverage_weight > 0:
+        cov_sel = (np.ones(len(tgt.vertices), dtype=bool) if coverage_target_mask is None
+                   else coverage_target_mask)
+        cov_pts = tgt.vertices[cov_sel]
+        cov_normals = vertex_normals(tgt.vertices, tgt.faces)[cov_sel]
     xt = torch.nn.Parameter(torch.as_tensor(x.copy()))
     lm_t = torch.as_tensor(lm)
     u_l_t = torch.as_tensor(u_l)
@@ -167,6 +193,23 @@ def _polish(x: np.ndarray, faces: np.ndarray, tgt: MeshProximity, lm: np.ndarray
         land = ((xt[lm_t] - u_l_t) ** 2).sum(-1).mean() / s2 if len(lm) else xt.sum() * 0
         loss = (data + config.polish_landmark_weight * land + config.polish_laplacian_weight * reg.laplacian(xt)
                 + config.polish_edge_weight * reg.edge(xt) + config.polish_normal_weight * reg.normal(xt))
+        if config.polish_orientation_weight > 0:
+            loss = loss + config.polish_orientation_weight * orientation_penalty(
+                xt, faces_t, normals_ref, config.polish_orientation_margin)
+        if config.polish_arap_weight > 0:
+            loss = loss + config.polish_arap_weight * reg.arap(xt)
+        if config.polish_coverage_weight > 0:
+            # target -> template: each target vertex pulls its nearest vertex (same filters as the
+            # data term), so concave parts the forward term bridges (an armpit, a crotch) get covered
+            dist, near = cKDTree(xd).query(cov_pts, k=1)
+            keep = ((dist < config.max_distance) & ((vn[near] * cov_normals).sum(1) > cos_min) & coverage_mask[near])
+            if keep.any():
+                j = torch.as_tensor(near[keep])
+                # point-to-plane: along the target normal only, so the many target points that share
+                # a nearest vertex do not drag it sideways (bunching the mesh into ridges)
+                off = ((xt[j] - torch.as_tensor(cov_pts[keep])) * torch.as_tensor(cov_normals[keep])).sum(-1)
+                cov = (off ** 2).mean() / s2
+                loss = loss + config.polish_coverage_weight * cov
         loss.backward()
         opt.step()
     return xt.detach().numpy().copy()

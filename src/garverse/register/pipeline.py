@@ -5,6 +5,7 @@ landmarks. Input checks raise :class:`RegistrationInputError` (a ``ValueError``)
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -18,7 +19,7 @@ from garverse.geometry.normals import face_areas
 from garverse.geometry.topology import boundary_loops, edge_face_counts, k_ring
 from garverse.register.align import Similarity, refine_similarity_icp, similarity_from_correspondences
 from garverse.geometry.sampling import resample_polyline
-from garverse.register.boundary import BoundaryTarget, StripFit, fit_strip, rim_curve_from_band
+from garverse.register.boundary import BoundaryTarget, StripFit, is_ordered_loop, fit_strip, rim_curve_from_band
 from garverse.register.config import BoundaryFitConfig, RegistrationConfig
 from garverse.register.nicp import NicpResult, normalising_frame, nicp
 
@@ -120,21 +121,26 @@ def register_garment(template: GarmentTemplate | TriMesh, target: TriMesh,
 
     t0 = time.perf_counter()
     targets, rims = _resolve_band_targets(boundary_targets, loops, config.boundary)
-    strips = _fit_strips(mesh.vertices, mesh.faces, loops, targets, rims, config.boundary)
+    # the fit that feeds the pre-alignment keeps the template's own correspondences along each loop:
+    # laying the unaligned loop along its target by arc length (slide_init) would turn it about its
+    # own axis, which the similarity would take for a rotation of the garment
+    first = dataclasses.replace(config.boundary, slide_init=False) if config.prealign != "none" else config.boundary
+    strips = _fit_strips(mesh.vertices, mesh.faces, loops, targets, rims, first)
     start_mesh, sim = mesh, None
     t1 = time.perf_counter()
     if config.prealign != "none":
         lm, lp = _landmarks(strips)
         scaled = config.prealign == "similarity"
+        bounds = _scale_bounds(mesh.vertices, loops, targets, config.prealign_scale_tolerance) if scaled else None
         try:
-            sim = similarity_from_correspondences(mesh.vertices[lm], lp, with_scale=scaled)
+            sim = similarity_from_correspondences(mesh.vertices[lm], lp, with_scale=scaled, scale_bounds=bounds)
             # the strip fit started from the unaligned template, whose regularisers bias it: refine on
             # the loops against their own target curves (~1 mm spacing of the loops' scale)
             spacing = 0.5 * float(np.median([np.linalg.norm(np.diff(mesh.vertices[b.vertex_indices], axis=0),
                                                              axis=1).mean() for b in loops]))
             sim = refine_similarity_icp([mesh.vertices[b.vertex_indices] for b in loops],
                                         [_densified(targets[b.name].points, spacing * sim.scale)
-                                         for b in loops], sim, with_scale=scaled)
+                                         for b in loops], sim, with_scale=scaled, scale_bounds=bounds)
         except ValueError as exc:
             log.info("pre-alignment skipped: %s", exc)
             sim = None
@@ -142,10 +148,28 @@ def register_garment(template: GarmentTemplate | TriMesh, target: TriMesh,
             log.info("pre-alignment: rotation %.2f deg, scale %.4f, translation %s", sim.rotation_angle_deg,
                      sim.scale, np.round(sim.translation, 4))
             start_mesh = mesh.with_vertices(sim.apply(mesh.vertices))
+        if sim is not None or first != config.boundary:
             strips = _fit_strips(start_mesh.vertices, mesh.faces, loops, targets, rims, config.boundary)
     t2 = time.perf_counter()
     lm, lp = _landmarks(strips)
-    res = nicp(start_mesh, target, lm, lp, config.nicp)
+    data_mask = None
+    if config.strip_landmarks == "loop":
+        # the loops follow their fitted positions only; their rings become ordinary vertices
+        on_loop = np.zeros(mesh.num_vertices, dtype=bool)
+        on_loop[np.concatenate([b.vertex_indices for b in loops])] = True
+        data_mask = ~on_loop
+        keep = on_loop[lm]
+        lm, lp = lm[keep], lp[keep]
+    # the target -> template term must not pull the strips: their nearest target points include the
+    # caps of a closed target (inside the openings)
+    in_strip = np.zeros(mesh.num_vertices, dtype=bool)
+    in_strip[np.concatenate([f.vertex_indices for f in strips])] = True
+    cap_free = None
+    if config.nicp.polish_coverage_weight > 0:
+        _, scale = normalising_frame(start_mesh.vertices)
+        cap_free = ~near_caps(target, [targets[b.name].points for b in loops],
+                              config.nicp.coverage_cap_distance * scale)
+    res = nicp(start_mesh, target, lm, lp, config.nicp, data_mask, ~in_strip, cap_free)
     t3 = time.perf_counter()
     log.info("registered %d vertices: boundary fit %.2f s, pre-align + refit %.2f s, nicp %.2f s",
              mesh.num_vertices, t1 - t0, t2 - t1, t3 - t2)
@@ -184,9 +208,59 @@ def _fit_strips(vertices: np.ndarray, faces: np.ndarray, loops: Sequence[Boundar
     return strips
 
 
+def near_caps(target: TriMesh, curves: Sequence[np.ndarray], distance: float) -> np.ndarray:
+    """(T,) bool: target vertices within ``distance`` (target units) of the cap of a boundary: the fan
+    of triangles from each ordered target curve's centroid, as :func:`garverse.geometry.closing.cap_holes`
+    closes a garment before its occupancy is computed (so a closed, implicit-stage-like target has its
+    caps there). Unordered point sets (no polyline) are skipped."""
+    from garverse.geometry.nearest import MeshProximity
+
+    vs, fs, base = [], [], 0
+    for c in curves:
+        c = np.asarray(c, dtype=np.float64)
+        if len(c) < 3 or not is_ordered_loop(c):
+            continue
+        n = len(c)
+        vs.append(np.vstack([c, c.mean(0)]))
+        fs.append(base + np.stack([np.arange(n), np.roll(np.arange(n), -1), np.full(n, n)], axis=1))
+        base += n + 1
+    if not vs:
+        return np.zeros(target.num_vertices, dtype=bool)
+    fan = MeshProximity(np.vstack(vs), np.vstack(fs))
+    return fan.closest(target.vertices).distances < distance
+
+
+def _loop_length(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1).sum())
+
+
+def _scale_bounds(vertices: np.ndarray, loops: Sequence[BoundaryLoop], targets: Mapping[str, BoundaryTarget],
+                  tolerance: float) -> tuple[float, float] | None:
+    """Scale guard of the similarity pre-alignment (issue 9): (rho / tolerance, rho * tolerance) with
+    rho = (total length of the ordered target curves) / (total length of their template loops). A
+    similarity scales every length, the openings' too; a scale far from rho means the landmarks'
+    spread changed with the style (a hem moved up, as for shorts from the trousers template), not
+    the garment's size, and must not shrink the whole template. ``None`` (no guard) when the
+    tolerance is 0 or no target is an ordered curve."""
+    if tolerance <= 0:
+        return None
+    lt, lm = 0.0, 0.0
+    for b in loops:
+        p = targets[b.name].points
+        if targets[b.name].kind == "curve" and is_ordered_loop(p):
+            lt += _loop_length(p)
+            lm += _loop_length(vertices[b.vertex_indices])
+    if lt <= 0 or lm <= 0:
+        return None
+    rho = lt / lm
+    return rho / tolerance, rho * tolerance
+
+
 def _densified(points: np.ndarray, spacing: float) -> np.ndarray:
     """Resample a target curve every ``spacing`` if its points look ordered along a closed loop (no
     gap between consecutive points over 5x the median); unordered point sets are used as they are."""
+    # the original test (kept so the pre-alignment is unchanged; it calls a coat's opening, whose edges
+    # vary 1-6 cm, unordered, where :func:`is_ordered_loop` does not)
     gaps = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
     return resample_polyline(points, spacing) if gaps.max() <= 5 * np.median(gaps) else points
 

@@ -127,6 +127,8 @@ class ProtocolResult:
     """Band targets: median distance of the extracted rim points to the true boundary curves."""
     crease_fraction: float | None = None
     """Band targets: fraction of rim cross-sections with a crease (the rest fell back to the axis)."""
+    prealign_scale: float | None = None
+    """Scale of the similarity pre-alignment (``None`` when off or skipped)."""
 
     def as_dict(self) -> dict:
         return {"before": self.before, "after": self.after,
@@ -135,7 +137,7 @@ class ProtocolResult:
                 "boundary_error_p90_mm": self.boundary_error_p90_mm,
                 "boundary_error_before_median_mm": self.boundary_error_before_median_mm,
                 "rim_error_median_mm": self.rim_error_median_mm, "crease_fraction": self.crease_fraction,
-                "seconds": self.seconds}
+                "prealign_scale": self.prealign_scale, "seconds": self.seconds}
 
 
 def run_protocol(coarse: GarmentTemplate, gt: TriMesh, spec: TargetSpec = NOISE_FREE,
@@ -173,7 +175,8 @@ def run_protocol(coarse: GarmentTemplate, gt: TriMesh, spec: TargetSpec = NOISE_
                 "fscore_5mm": m.fscore[5.0], "fscore_10mm": m.fscore[10.0]}
 
     return ProtocolResult(pick(m0), pick(m1), float(np.median(e1)), float(np.percentile(e1, 90)),
-                          float(np.median(e0)), res.seconds, res.mesh, target, rim_err, crease)
+                          float(np.median(e0)), res.seconds, res.mesh, target, rim_err, crease,
+                          None if res.prealignment is None else float(res.prealignment.scale))
 
 
 def thin_part_drop_regions(gt: TriMesh, template: GarmentTemplate, num_regions: int = 2, radius_m: float = 0.03,
