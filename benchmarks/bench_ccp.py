@@ -9,7 +9,10 @@ top + coat; lower: pant + skirt; full: dress + coat), as listed in ``ccp/labels.
 ``garverse_categories``; CCP's ``unclear`` pixels are ignored (neither counted nor penalised). The
 predicted mask is the garment's visible silhouette (``<category>_silhouette.png``, original photo
 size). The category is counted right when it is the labelled category with the most pixels in its
-region. Photos where reconstruction fails count as IoU 0 for every labelled garment region.
+region. Photos where reconstruction fails count as IoU 0 for every labelled garment region. Also
+printed: each garment against its own category's labels where that category is labelled (the
+measure for a top under a coat, whose visible part is small against the upper region), and per photo
+all garments together (the union of the silhouettes against the union of the garment labels).
 
 ``--garment-masks labels`` is an oracle that isolates the 3D fit from the parser: the photo's CCP
 labels, as one-hot class probabilities in the parser's classes (``train.parser.ccp_class_lut``;
@@ -65,7 +68,7 @@ def main() -> None:
         cfg.body, garment_masks="parser" if args.garment_masks == "labels" else args.garment_masks))
     if args.no_fit:
         cfg = dataclasses.replace(cfg, silhouette_fit=None)
-    ious, right, rows, cat_ious = [], [], [], []
+    ious, right, rows, cat_ious, union_ious, own_ious = [], [], [], [], [], {}
     for pid in val:
         labels = np.asarray(Image.open(CCP / "labels" / f"{pid}.png"))
         oracle["labels"] = labels
@@ -85,10 +88,14 @@ def main() -> None:
             return float(inter / union) if union else 1.0
 
         found = {}
+        pred_union = np.zeros(labels.shape, bool)
         for g in (report or {"garments": []})["garments"]:
             region = g["region"]
             gt = np.any([labelled[c] for c in REGION_CATEGORIES[region]], axis=0)
             pred = np.asarray(Image.open(out / F.garment(g["category"], "silhouette"))) > 127
+            pred_union |= pred
+            if labelled[g["category"]].sum() >= PRESENCE_MIN_FRACTION * n_person:
+                own_ious.setdefault(g["category"], []).append(iou(pred, labelled[g["category"]]))
             counts = {c: int(labelled[c].sum()) for c in REGION_CATEGORIES[region]}
             truth = max(counts, key=counts.get) if max(counts.values()) > 0 else None
             found[g["category"]] = {"iou": round(iou(pred, gt), 4), "labelled": truth,
@@ -101,6 +108,7 @@ def main() -> None:
             else:  # a garment the labels do not have
                 cat_ious.append(0.0)
         cat_ious += [0.0] * len(present - set(found))  # labelled garments not reconstructed
+        union_ious.append(iou(pred_union, np.any([labelled[c] for c in CATEGORIES], axis=0)))
         if report is None:  # every labelled garment region is missed
             for cs in (("top", "coat"), ("pant", "skirt"), ("dress",)):
                 if np.isin(labels, np.concatenate([cats[c] for c in cs])).any():
@@ -113,6 +121,12 @@ def main() -> None:
     print(f"per-category IoU (each reconstructed garment against its category's labels; labelled garments "
           f"missed and garments the labels lack count 0): median {statistics.median(cat_ious):.3f}, "
           f"mean {statistics.mean(cat_ious):.3f} over {len(cat_ious)}")
+    own = [x for v in own_ious.values() for x in v]
+    print("own-category IoU (each reconstructed garment whose category is labelled, against those labels): "
+          + ", ".join(f"{c} {statistics.median(v):.3f} (n={len(v)})" for c, v in own_ious.items())
+          + (f"; all: median {statistics.median(own):.3f}, mean {statistics.mean(own):.3f} over {len(own)}" if own else ""))
+    print(f"all garments together (union of the silhouettes against the union of the garment labels, per photo): "
+          f"median {statistics.median(union_ious):.3f}, mean {statistics.mean(union_ious):.3f} over {len(union_ious)}")
 
 def _install_label_oracle(oracle: dict) -> None:
     """Replace the body stage's parser masks by the read of ``oracle["labels"]`` (module docstring)."""

@@ -9,7 +9,8 @@ posed ground truth M_D.
     .venv/bin/python benchmarks/bench_coarse.py SYNTH_DIR [--coarse-model CKPT] [--views 1] [--iterations 40]
                                                 [--estimated]
 
-``--estimated`` adds the same (a) and (c) with the **estimated** body, camera, masks and category:
+``--estimated`` adds (a) and (c), and (b) and (c) of the estimator when ``--coarse-model`` is given, with
+the **estimated** body, camera, masks and category:
 ``garverse reconstruct``'s own path (``recon.body_stage.process_photo`` on the rendered image, the
 parser's masks and categories, ``recon.reconstruct.reconstruct_person`` with and without the
 silhouette fit). Its garment overlapping the rendered target most is scored, whatever its category
@@ -121,8 +122,13 @@ def main() -> None:
                                               _joints_camera(body, item.body, w2c_true))
         c2w = np.linalg.inv(w2c_true)
         out = {}
-        for name, cfg in (("a_mean_lbs_est", ReconstructConfig(silhouette_fit=None)),
-                          ("c_mean_lbs_fit_est", ReconstructConfig(silhouette_fit=fit_cfg))):
+        variants = [("a_mean_lbs_est", ReconstructConfig(coarse_model=None, silhouette_fit=None)),
+                    ("c_mean_lbs_fit_est", ReconstructConfig(coarse_model=None, silhouette_fit=fit_cfg))]
+        if args.coarse_model:
+            variants += [("b_estimate_est", ReconstructConfig(coarse_model=args.coarse_model, silhouette_fit=None)),
+                         ("c_estimate_fit_est", ReconstructConfig(coarse_model=args.coarse_model,
+                                                                  silhouette_fit=fit_cfg))]
+        for name, cfg in variants:
             rec = reconstruct_person(res, cfg)
             if not rec.garments:
                 continue
@@ -198,6 +204,10 @@ def main() -> None:
             ce = statistics.median(r["chamfer_mm"] for r in by["c_mean_lbs_fit_est"])
             summary[cat].update({"a_est_chamfer_mm": round(ae, 2), "c_est_chamfer_mm": round(ce, 2),
                                  "est_ratio_c_to_a": round(ce / ae, 3)})
+        if "a_mean_lbs_est" in by and "c_estimate_fit_est" in by:
+            ce = statistics.median(r["chamfer_mm"] for r in by["c_estimate_fit_est"])
+            summary[cat].update({"c_estimate_est_chamfer_mm": round(ce, 2),
+                                 "est_ratio_c_estimate_to_a": round(ce / ae, 3)})
     print(json.dumps({"summary": summary}, indent=1))
 
 

@@ -178,6 +178,8 @@ def test_shipped_pca_models_match_their_templates_topology():
         assert model.mean.shape == get_template(c).mesh.vertices.shape
         assert stds.shape == (model.num_components,) and (stds > 0).all()
         comps = model.components.astype(np.float64)
-        np.testing.assert_allclose(comps @ comps.T, np.eye(model.num_components), atol=1e-5)  # orthonormal
+        # orthonormal to the shipped float16 components' precision (2^-11 relative per element; the
+        # Gram matrix's rounding errors average out to ~3e-5 over the ~10^4 coordinates)
+        np.testing.assert_allclose(comps @ comps.T, np.eye(model.num_components), atol=2e-4)
         a = np.arange(1, model.num_components + 1) * 0.01
-        np.testing.assert_allclose(model.encode(model.decode(a)), a, atol=1e-6)
+        np.testing.assert_allclose(model.encode(model.decode(a)), a, atol=2e-4 * np.abs(a).sum())
