@@ -391,3 +391,18 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
                    "--preset", "smoke", "--no-progress"])
     assert rc == 2 and "no such synthesis directory" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_cli_trains_the_ablations(mini_synth_run, tmp_path):
+    """``--no-coarse-prior`` / ``--no-normals`` train the ablations (paper Table 2), recorded in the
+    checkpoint's config and command."""
+    from garverse.models.implicit import load_implicit_surface
+
+    root, _ = mini_synth_run
+    rc = cli_main(["train", "implicit", "--data", str(root), "--out", str(tmp_path / "o"), "--preset", "smoke",
+                   "--steps", "1", "--no-coarse-prior", "--no-normals", "--no-progress"])
+    assert rc == 0
+    loaded = load_implicit_surface(tmp_path / "o" / "implicit_surface.safetensors")
+    assert not loaded.config.use_coarse_prior and not loaded.config.use_normals
+    assert loaded.metadata["command"].endswith("--no-coarse-prior --no-normals")

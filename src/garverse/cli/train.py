@@ -50,11 +50,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "smoke: a few steps of a tiny network (checks); ship: the run to ship", run_boundary)
     g.add_argument("--no-triplane", action="store_true",
                    help="the 2D-only ablation: pixel-aligned features only, no triplane of the coarse garment")
-    _add_model(models, "implicit", "the pixel-aligned implicit fine surface: image crop + normals + posed coarse "
-               "garment -> occupancy", "the implicit fine surface on the train split of a synthesis and validate it "
-               "on the test split", "implicit_surface.safetensors",
-               "synthesis directory (garverse synth --out), with renders", IMPLICIT_PRESET_NAMES,
-               "smoke: a few steps of a tiny network (checks); ship: the run to ship", run_implicit)
+    g = _add_model(models, "implicit", "the pixel-aligned implicit fine surface: image crop + normals + posed coarse "
+                   "garment -> occupancy", "the implicit fine surface on the train split of a synthesis and validate "
+                   "it on the test split", "implicit_surface.safetensors",
+                   "synthesis directory (garverse synth --out), with renders", IMPLICIT_PRESET_NAMES,
+                   "smoke: a few steps of a tiny network (checks); ship: the run to ship", run_implicit)
+    g.add_argument("--no-coarse-prior", action="store_true",
+                   help="the ablation without the coarse prior: no signed offset of the posed coarse garment")
+    g.add_argument("--no-normals", action="store_true", help="the ablation without the normal maps")
     return p
 
 
@@ -141,9 +144,21 @@ def run_normals(args: argparse.Namespace) -> int:
 
 
 def run_implicit(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from garverse.train.implicit import IMPLICIT_PRESETS, train_implicit
 
-    return _run(args, IMPLICIT_PRESETS, train_implicit)
+    flags = [f for f, on in (("--no-coarse-prior", args.no_coarse_prior), ("--no-normals", args.no_normals)) if on]
+    if not flags:
+        return _run(args, IMPLICIT_PRESETS, train_implicit)
+    presets = {k: dataclasses.replace(v, model=dataclasses.replace(
+        v.model, use_coarse_prior=not args.no_coarse_prior, use_normals=not args.no_normals))
+        for k, v in IMPLICIT_PRESETS.items()}
+
+    def train_ablation(data, out, config, command, resume):
+        return train_implicit(data, out, config, command=command + " " + " ".join(flags), resume=resume)
+
+    return _run(args, presets, train_ablation)
 
 
 def run_boundary(args: argparse.Namespace) -> int:
