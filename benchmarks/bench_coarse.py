@@ -19,6 +19,10 @@ estimated world frame differs from the true one (depth and scale are ambiguous f
 the prediction is first mapped by the similarity (Procrustes, with scale) that aligns the fitted
 body's joints onto the true body's, both in their camera's frame (as PA-MPJPE).
 
+``o_true_coarse_lbs`` is an oracle, the floor of the coarse level: the true T-posed coarse garment M_C
+posed by the same LBS (not fitted); what separates it from M_D is the simulated deformation and the
+local detail (Eqs. 1-3), which no T-posed garment posed by LBS reaches.
+
 Per category, medians over the test split's items and views: Chamfer (mm, both directions and their
 mean), normal consistency, F-score @10 mm, boundary IoU (each named boundary loop's vertices of the
 prediction against the ground truth's, radius 10 mm; ``geometry.metrics.boundary_iou``), and the
@@ -159,7 +163,8 @@ def main() -> None:
             for vdir in item.views[:args.views]:
                 view = read_render_view(index.item_dir("fine", cat, i) / vdir)
                 variants = {"a_mean_lbs": (pca.mean, np.zeros(pca.num_components)),
-                            "a_template_lbs": (tmpl.mesh.vertices, None)}
+                            "a_template_lbs": (tmpl.mesh.vertices, None),
+                            "o_true_coarse_lbs": (item.garment_coarse_tpose.vertices, None)}
                 if estimator is not None and cat in estimator.config.categories:
                     x = coarse_input(view.image, view.mask_visible, view.mask_amodal, estimator.config.input_size,
                                      estimator.config.crop_margin)
@@ -178,6 +183,8 @@ def main() -> None:
                     posed = resolve_collisions(pose_garment(g, tmpl.mesh.faces, ctx, bone_t, None, 10, tr),
                                                body_posed, body.faces)
                     results.setdefault(cat, {}).setdefault(name, []).append(score(posed, item.garment_posed, tmpl, view))
+                    if name.startswith("o_"):  # the oracle is not fitted
+                        continue
                     fitted = fit_garment_silhouette(g, alpha, None if alpha is None else basis[name], tr, ctx, mean,
                                                     bone_t, tmpl.mesh.faces, view.camera, view.mask_visible,
                                                     view.mask_amodal, fit_cfg)
@@ -196,7 +203,7 @@ def main() -> None:
     for cat, by in results.items():
         a = statistics.median(r["chamfer_mm"] for r in by["a_mean_lbs"])
         best = min((statistics.median(r["chamfer_mm"] for r in rows), n) for n, rows in by.items()
-                   if not n.endswith("_est"))
+                   if not n.endswith("_est") and not n.startswith("o_"))
         summary[cat] = {"a_chamfer_mm": round(a, 2), "best": best[1], "best_chamfer_mm": round(best[0], 2),
                         "ratio_to_a": round(best[0] / a, 3)}
         if "a_mean_lbs_est" in by and "c_mean_lbs_fit_est" in by:
