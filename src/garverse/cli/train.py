@@ -154,11 +154,7 @@ def run_implicit(args: argparse.Namespace) -> int:
     presets = {k: dataclasses.replace(v, model=dataclasses.replace(
         v.model, use_coarse_prior=not args.no_coarse_prior, use_normals=not args.no_normals))
         for k, v in IMPLICIT_PRESETS.items()}
-
-    def train_ablation(data, out, config, command, resume):
-        return train_implicit(data, out, config, command=command + " " + " ".join(flags), resume=resume)
-
-    return _run(args, presets, train_ablation)
+    return _run_ablation(args, presets, train_implicit, flags)
 
 
 def run_boundary(args: argparse.Namespace) -> int:
@@ -167,8 +163,13 @@ def run_boundary(args: argparse.Namespace) -> int:
     if not args.no_triplane:
         return _run(args, BOUNDARY_PRESETS, train_boundary)
     presets = {k: v.without_triplane() for k, v in BOUNDARY_PRESETS.items()}
+    return _run_ablation(args, presets, train_boundary, ["--no-triplane"])
 
-    def train_2d(data, out, config, command, resume):
-        return train_boundary(data, out, config, command=command + " --no-triplane", resume=resume)
 
-    return _run(args, presets, train_2d)
+def _run_ablation(args: argparse.Namespace, presets, train_fn, flags: list[str]) -> int:
+    """``_run`` with an ablation's presets, its flags recorded at the end of the training command."""
+
+    def train_ablation(data, out, config, command, resume):
+        return train_fn(data, out, config, command=command + " " + " ".join(flags), resume=resume)
+
+    return _run(args, presets, train_ablation)

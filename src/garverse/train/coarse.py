@@ -124,8 +124,8 @@ class CoarseTrainConfig:
 #: (the shipped estimator; docs/training.md).
 COARSE_PRESETS: dict[str, CoarseTrainConfig] = {
     "smoke": CoarseTrainConfig(train=SMOKE, model=CoarseEstimatorConfig(input_size=64, widths=(8, 16, 32, 64))),
-    # 6,000 steps (60 epochs of the train synthesis's 1,600 views): 80 min on one contended thread,
-    # beside the normal estimator's run on the other core (docs/training.md, "Shipping")
+    # 6,000 steps (60 epochs of the train synthesis's 1,600 views): 72 min on one thread, beside the
+    # normal estimator's run on the other core (docs/training.md, "The shipped run")
     "ship": CoarseTrainConfig(train=dataclasses.replace(SHIP, steps=6000)),
 }
 
