@@ -363,18 +363,28 @@ def soft_silhouette_uv(uv: torch.Tensor, faces, size: tuple[int, int], sigma_px:
         keep = torch.as_tensor(face_mask, device=uv.device)
         f, contour = f[keep], contour[keep]
     tri = uv[f]                                                        # (F, 3, 2)
-    face, row, col = face_pixel_pairs(tri, (h, w), cutoff_sigmas * sigma_px)
     # Pixels inside a face without contour edges or vertices are covered for certain (S = 1, no
     # gradient) whatever the other faces there add: drop all their pairs (exact, and most of the work
     # inside a silhouette).
     is_certain_face = ~contour.any(dim=1)
     certain = _covered_pixels(tri[is_certain_face], (h, w), closed=False)
+    if aggregation == "max":
+        # With "max", the certain faces need no pairs at all (exact up to pixel centres lying on
+        # an edge between two of them): a pixel they do not cover takes the max of the others,
+        # and that max is attained by a face with a contour element — outside, the nearest point
+        # of the union of triangles lies on its outline, which consists of contour edges; inside
+        # some non-certain face, that face's d > 0 beats every face not covering the pixel. This
+        # leaves the faces along the outline (a few % of a garment's), i.e. most of the fit's work.
+        tri_pairs, contour_pairs = tri[~is_certain_face], contour[~is_certain_face]
+    else:
+        tri_pairs, contour_pairs = tri, contour
+    face, row, col = face_pixel_pairs(tri_pairs, (h, w), cutoff_sigmas * sigma_px)
     keep = ~certain[row * w + col]
     face, row, col = face[keep], row[keep], col[keep]
     if aggregation == "union":
-        soft = -torch.expm1(_Union.apply(tri, contour, face, row, col, (h, w), float(sigma_px)))
+        soft = -torch.expm1(_Union.apply(tri_pairs, contour_pairs, face, row, col, (h, w), float(sigma_px)))
     elif aggregation == "max":
-        soft = torch.sigmoid(_Max.apply(tri, contour, face, row, col, (h, w)) / sigma_px)
+        soft = torch.sigmoid(_Max.apply(tri_pairs, contour_pairs, face, row, col, (h, w)) / sigma_px)
     else:
         raise ValueError(f"unknown aggregation {aggregation!r}")
     return torch.where(certain, 1.0, soft).reshape(h, w)
