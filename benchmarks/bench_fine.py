@@ -36,7 +36,7 @@ refine (``refine_garment``'s ``ValueError``: empty surface, failed registration)
     .venv/bin/python benchmarks/bench_fine.py SYNTH_DIR --normal-model N --implicit-model I --boundary-model B
         [--implicit-no-prior-model I0] [--implicit-no-normals-model I1] [--boundary-2d-model B2]
         [--dense] [--limit N] [--categories skirt pant] [--views 1] [--voxel-mm 8] [--band-mm 40]
-        [--registration full|quick] [--samples 100000] [--no-prior-extraction dense|band]
+        [--registration full|quick|refine] [--samples 100000] [--no-prior-extraction dense|band]
 
 ``garverse train implicit`` has no switch for the two implicit ablations: train them with
 ``train.implicit.train_implicit(data, out, dataclasses.replace(IMPLICIT_PRESETS["ship"],
@@ -224,7 +224,7 @@ def main() -> None:
     ap.add_argument("--dense-voxel-mm", type=float, default=None, help="voxel of --dense (default: --voxel-mm)")
     ap.add_argument("--voxel-mm", type=float, default=None, help="marching-cubes voxel (default FineConfig's)")
     ap.add_argument("--band-mm", type=float, default=None, help="band half-width (default FineConfig's)")
-    ap.add_argument("--registration", choices=("full", "quick"), default="full")
+    ap.add_argument("--registration", choices=("full", "quick", "refine"), default="full")
     ap.add_argument("--views", type=int, default=1, help="views per test item")
     ap.add_argument("--samples", type=int, default=None,
                     help="surface samples a side for Chamfer, NC, F (default geometry.metrics.NUM_SURFACE_SAMPLES)")

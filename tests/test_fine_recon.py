@@ -117,6 +117,19 @@ def test_quick_registration_preset_shortens_the_category_schedule():
         registration_preset("coat", "slow")
 
 
+@pytest.mark.parametrize("category", ["dress", "pant", "top"])
+def test_refine_registration_preset_starts_in_place(category):
+    from garverse.register.curve_targets import REFINE_MAX_STIFFNESS, registration_preset
+
+    full, refine = registration_preset(category, "full"), registration_preset(category, "refine")
+    assert refine.prealign == "none" and full.prealign != "none"
+    assert refine.boundary.num_iterations == full.boundary.num_iterations // 2
+    # the soft tail of the category's own schedule, in its order
+    want = tuple(s for s in full.nicp.stages if s.stiffness <= REFINE_MAX_STIFFNESS)
+    assert refine.nicp.stages == want and 0 < len(want) < len(full.nicp.stages)
+    assert refine.nicp.polish_iterations == full.nicp.polish_iterations
+
+
 # --- smoke networks on a mini-synthesis view --------------------------------------------------------
 
 

@@ -46,6 +46,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                             f"the shipped one")
     p.add_argument("--fine-voxel-mm", type=float, default=None,
                    help="fine level: marching-cubes voxel side in mm (default: FineConfig.voxel_m); larger is faster")
+    p.add_argument("--registration", choices=("full", "quick", "refine"), default=None,
+                   help="fine level: registration schedule (default: FineConfig.registration; "
+                        "register.curve_targets.RegistrationPreset)")
     add_mask_arguments(p)
     p.set_defaults(run=run)
     return p
@@ -93,6 +96,8 @@ def run(args) -> int:
         if not args.fine_voxel_mm > 0:
             raise ValueError(f"--fine-voxel-mm {args.fine_voxel_mm}: must be > 0")
         fine = dataclasses.replace(fine, voxel_m=args.fine_voxel_mm / 1000.0)
+    if args.registration is not None:
+        fine = dataclasses.replace(fine, registration=args.registration)
     base = dataclasses.replace(base, level=args.level, fine=fine)
     out_root = Path(args.out)
     rows, failed = [], 0

@@ -77,7 +77,7 @@ class Registrar(Protocol):
         target: the fine surface (closed, world, metres).
         curves: boundary name -> (K, 3) target curve points, one per boundary.
         category: the garment category (picks the registration schedule).
-        preset: ``"full"`` or ``"quick"`` (``register.config.RegistrationPreset``).
+        preset: ``"full"``, ``"quick"`` or ``"refine"`` (``register.curve_targets.RegistrationPreset``).
     Returns:
         an object with ``mesh`` (the coarse garment's faces exactly) and ``seconds``.
     """
@@ -107,8 +107,9 @@ class FineConfig:
     """Where the boundary curves are searched about the coarse loops (``models.boundary``)."""
     min_curve_points: int = 3
     """A predicted boundary with fewer curve points is replaced by the coarse loop itself."""
-    registration: Literal["full", "quick"] = "full"
-    """The registration schedule of the category, whole or shortened (``register.registration_preset``)."""
+    registration: Literal["full", "quick", "refine"] = "full"
+    """The registration schedule of the category: whole, shortened, or for a start already in place
+    (``register.curve_targets.registration_preset``)."""
     cloud_seed: int = 0
     """Seed of the coarse point cloud the boundary predictor's triplane reads."""
 

@@ -18,18 +18,30 @@ from garverse.register.pipeline import RegistrationResult, register_garment
 
 #: How much of a category's schedule runs: ``"full"`` all of it; ``"quick"`` a third of the strip
 #: fit's Adam steps, at most 3 linear iterations per stiffness stage and a quarter of the polish
-#: (tests and previews: a few times faster, looser).
-RegistrationPreset = Literal["full", "quick"]
+#: (tests and previews: a few times faster, looser); ``"refine"`` for a start that is already in
+#: place, as the fine level's posed coarse garment M_P on its own implicit surface M_I: no
+#: pre-alignment (its similarity and second strip fit are there to bring a template into place),
+#: half the strip fit's steps, and only the schedule's stiffness stages at or below
+#: :data:`REFINE_MAX_STIFFNESS` (the stiff first stages keep a far template from folding before the
+#: landmarks pull it, which a start a few cm from its target does not need).
+RegistrationPreset = Literal["full", "quick", "refine"]
+#: The stiffest NICP stage the ``"refine"`` preset keeps.
+REFINE_MAX_STIFFNESS = 8.0
 
 
 def registration_preset(category: Category | str, preset: RegistrationPreset = "full") -> RegistrationConfig:
-    """``registration_config(category)`` as it is (``"full"``) or shortened (``"quick"``)."""
+    """``registration_config(category)`` as it is (``"full"``), shortened (``"quick"``) or for a start in place (``"refine"``)."""
     base = registration_config(category)
     if preset == "full":
         return base
-    if preset != "quick":
+    if preset not in get_args(RegistrationPreset):
         raise ValueError(f"unknown registration preset {preset!r} (expected one of {get_args(RegistrationPreset)})")
     b, n = base.boundary, base.nicp
+    if preset == "refine":
+        kept = tuple(s for s in n.stages if s.stiffness <= REFINE_MAX_STIFFNESS) or n.stages[-1:]
+        return dataclasses.replace(base, prealign="none",
+                                   boundary=dataclasses.replace(b, num_iterations=max(1, b.num_iterations // 2)),
+                                   nicp=dataclasses.replace(n, stages=kept))
     stages = tuple(dataclasses.replace(s, max_iterations=min(s.max_iterations, 3)) for s in n.stages)
     return dataclasses.replace(base, boundary=dataclasses.replace(b, num_iterations=max(1, b.num_iterations // 3)),
                                nicp=dataclasses.replace(n, stages=stages, polish_iterations=n.polish_iterations // 4))
@@ -46,4 +58,4 @@ def register_to_curves(coarse: TriMesh, boundaries: Sequence[BoundaryLoop], targ
     return register_garment(coarse, target, targets, registration_preset(category, preset), boundaries)
 
 
-__all__ = ["RegistrationPreset", "register_to_curves", "registration_preset"]
+__all__ = ["REFINE_MAX_STIFFNESS", "RegistrationPreset", "register_to_curves", "registration_preset"]
