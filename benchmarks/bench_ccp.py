@@ -3,6 +3,11 @@ benchmark): the silhouette IoU of each reconstructed garment's projection with i
 and whether its category matches the labels.
 
     .venv/bin/python benchmarks/bench_ccp.py [--limit 90] [--out /tmp/garverse_bench_ccp] [--no-fit]
+        [--level coarse|fine] [--registration full|quick|refine]
+
+``--level coarse`` (default) measures the coarse garments, ``fine`` the fine level's (the shipped
+fine networks, registered with ``register.curve_targets.register_to_curves``): the same files, so
+the same measures.
 
 A garment's labelled mask is the union of the CCP labels of the categories of its region (upper:
 top + coat; lower: pant + skirt; full: dress + coat), as listed in ``ccp/labels.json``
@@ -43,6 +48,8 @@ def main() -> None:
     ap.add_argument("--out", default="/tmp/garverse_bench_ccp")
     ap.add_argument("--no-fit", action="store_true")
     ap.add_argument("--garment-masks", default="parser", choices=("parser", "grabcut", "labels"))
+    ap.add_argument("--level", choices=("coarse", "fine"), default="coarse")
+    ap.add_argument("--registration", choices=("full", "quick", "refine"), default=None)
     args = ap.parse_args()
     from garverse.core.compute import configure_threads
 
@@ -56,11 +63,14 @@ def main() -> None:
     from garverse.io.layout import RECONSTRUCTION_FILES as F
     from garverse.vision.parsed_masks import PRESENCE_MIN_FRACTION
     from garverse.recon.reconstruct import ReconstructConfig, reconstruct_photo
+    from garverse.register.curve_targets import register_to_curves
 
     meta = json.loads((CCP / "labels.json").read_text())
     cats = {c: np.asarray(v) for c, v in meta["garverse_categories"].items()}
     val = json.loads((CCP / "split.json").read_text())["val"][:args.limit]
-    cfg = ReconstructConfig()
+    cfg = dataclasses.replace(ReconstructConfig(), level=args.level)
+    if args.registration:
+        cfg = dataclasses.replace(cfg, fine=dataclasses.replace(cfg.fine, registration=args.registration))
     oracle = {"labels": None}
     if args.garment_masks == "labels":
         _install_label_oracle(oracle)
@@ -78,7 +88,7 @@ def main() -> None:
         present = {c for c, m in labelled.items() if m.sum() >= PRESENCE_MIN_FRACTION * n_person}
         out = Path(args.out) / pid
         try:
-            report = reconstruct_photo(CCP / "images" / f"{pid}.jpg", out, cfg)
+            report = reconstruct_photo(CCP / "images" / f"{pid}.jpg", out, cfg, registrar=register_to_curves)
         except (ValueError, OSError) as exc:
             report = None
             print(json.dumps({"photo": pid, "error": str(exc)}), flush=True)

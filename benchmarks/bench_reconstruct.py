@@ -3,6 +3,10 @@ models loaded once) and the cold CLI (a fresh interpreter: imports and model loa
 and each garment's silhouette IoU against its masks; on the shared real photos and CCP val photos.
 
     .venv/bin/python benchmarks/bench_reconstruct.py [--runs 3] [--ccp 5] [--out /tmp/garverse_bench_recon]
+        [--level coarse|fine] [--registration full|quick|refine]
+
+``--level coarse`` (default) times issue 8's coarse level, ``fine`` issue 9's (the shipped fine
+networks, registration by ``register.curve_targets.register_to_curves``).
 
 Warm figures are medians over ``--runs`` runs per photo (the first run of the process is excluded
 from them); the cold figure is the median wall time of ``--runs`` fresh ``garverse reconstruct``
@@ -36,17 +40,29 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--ccp", type=int, default=5, help="CCP val photos (the first N of the split)")
     ap.add_argument("--out", default="/tmp/garverse_bench_recon")
+    ap.add_argument("--level", choices=("coarse", "fine"), default="coarse")
+    ap.add_argument("--registration", choices=("full", "quick", "refine"), default=None,
+                    help="fine level's registration schedule (default: FineConfig's)")
     args = ap.parse_args()
     from garverse.core.compute import configure_threads
 
     configure_threads()
     print_machine()
-    from garverse.recon.reconstruct import reconstruct_photo
+    import dataclasses
+
+    from garverse.recon.reconstruct import ReconstructConfig, reconstruct_photo
+    from garverse.register.curve_targets import register_to_curves
+
+    config = dataclasses.replace(ReconstructConfig(), level=args.level)
+    if args.registration:
+        config = dataclasses.replace(config, fine=dataclasses.replace(config.fine, registration=args.registration))
+    extra_cli = ["--level", args.level] + (["--registration", args.registration] if args.registration else [])
+    run = lambda photo, out: reconstruct_photo(photo, out, config, registrar=register_to_curves)  # noqa: E731
 
     todo = photos(args.ccp)
     if not todo:
         sys.exit("no photos found under ../shared/data")
-    reconstruct_photo(todo[0], Path(args.out) / "warmup")  # loads MediaPipe, anny, the renderer
+    run(todo[0], Path(args.out) / "warmup")  # loads MediaPipe, anny, the renderer
     rows = []
     for p in todo:
         times, stages = [], {}
@@ -54,7 +70,7 @@ def main() -> None:
         for r in range(args.runs):
             t = time.perf_counter()
             try:
-                report = reconstruct_photo(p, Path(args.out) / p.stem)
+                report = run(p, Path(args.out) / p.stem)
             except (ValueError, OSError) as exc:
                 report = None
                 print(f"{p.name}: {exc}")
@@ -72,7 +88,7 @@ def main() -> None:
     for _ in range(args.runs):
         t = time.perf_counter()
         subprocess.run([str(Path(sys.executable).parent / "garverse"), "reconstruct", str(todo[0]), "--out",
-                        str(Path(args.out) / "cold")], check=True, capture_output=True)
+                        str(Path(args.out) / "cold"), *extra_cli], check=True, capture_output=True)
         cold.append(time.perf_counter() - t)
     warm = [r["warm_s"] for r in rows]
     print(f"warm: median {statistics.median(warm):.2f} s per photo over {len(rows)} photos; "

@@ -108,7 +108,8 @@ def test_skinned_glb_reproduces_our_lbs(body, tmp_path):
 @requires_real("ryota.png")
 def test_reconstruct_cli_on_a_real_photo(tmp_path, capsys):
     out = tmp_path / "out"
-    assert cli_main(["reconstruct", str(real_photo("ryota.png")), "--out", str(out)]) == 0
+    # the coarse level: the fine level has its own test (tests/test_fine_recon.py) and triples the time
+    assert cli_main(["reconstruct", str(real_photo("ryota.png")), "--out", str(out), "--level", "coarse"]) == 0
     d = out / "ryota" / "person_00"
     report = json.loads((d / "report.json").read_text())
     cats = [g["category"] for g in report["garments"]]
