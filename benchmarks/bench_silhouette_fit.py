@@ -23,6 +23,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--ccp", type=int, default=3, help="CCP val photos (the first N of the split)")
+    ap.add_argument("--variants", nargs="+", default=None, help="only these settings (by name)")
     args = ap.parse_args()
     from garverse.core.compute import configure_threads
 
@@ -49,9 +50,17 @@ def main() -> None:
             except (ValueError, OSError) as exc:
                 print(f"{p.name}: {exc}")
     sf.fit_silhouette = original
+    r = dataclasses.replace
     variants = {"shipped": RECONSTRUCT_FIT,
-                "union": dataclasses.replace(RECONSTRUCT_FIT, aggregation="union"),
-                "20 iterations": dataclasses.replace(RECONSTRUCT_FIT, iterations=20)}
+                "union": r(RECONSTRUCT_FIT, aggregation="union"),
+                "20 iterations": r(RECONSTRUCT_FIT, iterations=20),
+                "80 iterations": r(RECONSTRUCT_FIT, iterations=80),
+                "192 px": r(RECONSTRUCT_FIT, max_side_px=192),
+                "80 it, 192 px": r(RECONSTRUCT_FIT, iterations=80, max_side_px=192),
+                "80 it, prior/10": r(RECONSTRUCT_FIT, iterations=80,
+                                     coefficient_prior_weight=RECONSTRUCT_FIT.coefficient_prior_weight / 10)}
+    if args.variants:
+        variants = {k: v for k, v in variants.items() if k in args.variants}
     print(f"{len(captured)} fits from {len(todo)} photos")
     for name, cfg in variants.items():
         secs, ious = [], []
