@@ -224,7 +224,8 @@ def main() -> None:
     ap.add_argument("--dense-voxel-mm", type=float, default=None, help="voxel of --dense (default: --voxel-mm)")
     ap.add_argument("--voxel-mm", type=float, default=None, help="marching-cubes voxel (default FineConfig's)")
     ap.add_argument("--band-mm", type=float, default=None, help="band half-width (default FineConfig's)")
-    ap.add_argument("--registration", choices=("full", "quick", "refine"), default="full")
+    ap.add_argument("--registration", choices=("full", "quick", "refine"), default="refine",
+                    help="registration schedule (default refine, as FineConfig)")
     ap.add_argument("--views", type=int, default=1, help="views per test item")
     ap.add_argument("--samples", type=int, default=None,
                     help="surface samples a side for Chamfer, NC, F (default geometry.metrics.NUM_SURFACE_SAMPLES)")

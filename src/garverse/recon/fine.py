@@ -107,9 +107,11 @@ class FineConfig:
     """Where the boundary curves are searched about the coarse loops (``models.boundary``)."""
     min_curve_points: int = 3
     """A predicted boundary with fewer curve points is replaced by the coarse loop itself."""
-    registration: Literal["full", "quick", "refine"] = "full"
+    registration: Literal["full", "quick", "refine"] = "refine"
     """The registration schedule of the category: whole, shortened, or for a start already in place
-    (``register.curve_targets.registration_preset``)."""
+    (``register.curve_targets.registration_preset``). ``"refine"`` by default: M_P starts on its own
+    M_I, and on one test item per category it gave the full schedule's Chamfer (within 0.4 mm) in
+    about half the time (9-12 s against 16-20 s a garment; docs/reconstruction.md)."""
     cloud_seed: int = 0
     """Seed of the coarse point cloud the boundary predictor's triplane reads."""
 
