@@ -270,3 +270,32 @@ def test_reconstruct_falls_back_to_the_coarse_level_without_a_model(smoke_models
     assert "coarse_ply" not in g["files"] and not (d / "top_coarse.ply").exists()
     for name in ("top.ply", "top.obj", "top.glb", "views.png", "report.json"):
         assert (d / name).is_file(), name
+
+
+# --- the shipped networks ------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+@requires_real("ryota.png")
+def test_shipped_fine_level_on_a_real_photo(tmp_path, capsys):
+    """The default run, with the three shipped fine networks, on a real photo nobody trained on: the
+    fine top keeps the template's topology, moves off the coarse one by a garment-scale amount (not
+    nothing, not a blow-up), with few flipped faces, and its silhouette still matches the photo's
+    masks (measured in session 8: mean shift 17 mm, 2.6 % flipped, amodal IoU 0.95)."""
+    from garverse.garment.templates import get_template
+    from garverse.io.mesh_io import read_mesh
+
+    out = tmp_path / "out"
+    assert cli_main(["reconstruct", str(real_photo("ryota.png")), "--out", str(out), "--category", "top"]) == 0
+    assert "ok (fine)" in capsys.readouterr().out
+    d = out / "ryota" / "person_00"
+    report = json.loads((d / "report.json").read_text())
+    (g,) = report["garments"]
+    assert report["level"] == "fine" and g["level"] == "fine"
+    assert g["fine"]["flipped_face_fraction"] < 0.1
+    assert g["silhouette_iou"]["amodal"] > 0.8
+    fine, coarse = read_mesh(d / "top.ply"), read_mesh(d / "top_coarse.ply")
+    np.testing.assert_array_equal(fine.faces, get_template("top").mesh.faces)
+    assert np.isfinite(fine.vertices).all()
+    shift_mm = 1000.0 * np.linalg.norm(fine.vertices - coarse.vertices, axis=1).mean()
+    assert 1.0 < shift_mm < 60.0
