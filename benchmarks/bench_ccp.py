@@ -3,7 +3,7 @@ benchmark): the silhouette IoU of each reconstructed garment's projection with i
 and whether its category matches the labels.
 
     .venv/bin/python benchmarks/bench_ccp.py [--limit 90] [--out /tmp/garverse_bench_ccp] [--no-fit]
-        [--level coarse|fine] [--registration full|quick|refine]
+        [--level coarse|fine] [--registration full|quick|refine] [--body-weight W]
 
 ``--level coarse`` (default) measures the coarse garments, ``fine`` the fine level's (the shipped
 fine networks, registered with ``register.curve_targets.register_to_curves``): the same files, so
@@ -50,6 +50,8 @@ def main() -> None:
     ap.add_argument("--garment-masks", default="parser", choices=("parser", "grabcut", "labels"))
     ap.add_argument("--level", choices=("coarse", "fine"), default="coarse")
     ap.add_argument("--registration", choices=("full", "quick", "refine"), default=None)
+    ap.add_argument("--body-weight", type=float, default=None,
+                    help="the silhouette fit's w_body (default: the shipped config's; 0: no body term)")
     args = ap.parse_args()
     from garverse.core.compute import configure_threads
 
@@ -78,7 +80,10 @@ def main() -> None:
         cfg.body, garment_masks="parser" if args.garment_masks == "labels" else args.garment_masks))
     if args.no_fit:
         cfg = dataclasses.replace(cfg, silhouette_fit=None)
-    ious, right, rows, cat_ious, union_ious, own_ious = [], [], [], [], [], {}
+    elif args.body_weight is not None:
+        cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit,
+                                                                          body_weight=args.body_weight))
+    ious, right, rows, cat_ious, union_ious, own_ious, inside = [], [], [], [], [], {}, []
     for pid in val:
         labels = np.asarray(Image.open(CCP / "labels" / f"{pid}.png"))
         oracle["labels"] = labels
@@ -101,6 +106,8 @@ def main() -> None:
         pred_union = np.zeros(labels.shape, bool)
         for g in (report or {"garments": []})["garments"]:
             region = g["region"]
+            if g.get("inside_body") is not None:
+                inside.append(g["inside_body"])
             gt = np.any([labelled[c] for c in REGION_CATEGORIES[region]], axis=0)
             pred = np.asarray(Image.open(out / F.garment(g["category"], "silhouette"))) > 127
             pred_union |= pred
@@ -135,6 +142,9 @@ def main() -> None:
     print("own-category IoU (each reconstructed garment whose category is labelled, against those labels): "
           + ", ".join(f"{c} {statistics.median(v):.3f} (n={len(v)})" for c, v in own_ious.items())
           + (f"; all: median {statistics.median(own):.3f}, mean {statistics.mean(own):.3f} over {len(own)}" if own else ""))
+    if inside:
+        print(f"garment area inside the posed body (report.json inside_body): median {statistics.median(inside):.4f}, "
+              f"mean {statistics.mean(inside):.4f}, max {max(inside):.4f} over {len(inside)} garments")
     print(f"all garments together (union of the silhouettes against the union of the garment labels, per photo): "
           f"median {statistics.median(union_ious):.3f}, mean {statistics.mean(union_ious):.3f} over {len(union_ious)}")
 

@@ -38,10 +38,8 @@ refine (``refine_garment``'s ``ValueError``: empty surface, failed registration)
         [--dense] [--limit N] [--categories skirt pant] [--views 1] [--voxel-mm 8] [--band-mm 40]
         [--registration full|quick|refine] [--samples 100000] [--no-prior-extraction dense|band]
 
-``garverse train implicit`` has no switch for the two implicit ablations: train them with
-``train.implicit.train_implicit(data, out, dataclasses.replace(IMPLICIT_PRESETS["ship"],
-model=dataclasses.replace(IMPLICIT_PRESETS["ship"].model, use_coarse_prior=False)))`` (or
-``use_normals=False``).
+The ablation networks are trained by ``garverse train implicit --no-coarse-prior`` /
+``--no-normals`` and ``garverse train boundary --no-triplane`` (docs/training.md).
 
 Per category, medians over the test split's items and views (a table, then one JSON line per row):
 Chamfer (mm, mean of the two directions, and each direction), normal consistency, F-score @5 / 10 mm

@@ -6,7 +6,7 @@ import pytest
 trimesh = pytest.importorskip("trimesh")
 pytest.importorskip("igl")
 
-from garverse.geometry.collision import count_inside, inside_mask, push_out_of_body  # noqa: E402
+from garverse.geometry.collision import count_inside, inside_mask, push_faces_out_of_body, push_out_of_body  # noqa: E402
 
 #: An icosphere (subdivision 4) of radius 1 lies between cos(half the edge angle) ≈ 0.9995 and 1.
 SPHERE_TOL = 2e-3
@@ -80,3 +80,47 @@ def test_push_out_of_an_edge_region_moves_along_the_gradient():
     p = np.array([[0.49, 0.45, 0.0]])  # 1 cm inside the +X face, 5 cm from the +Y face
     out = push_out_of_body(p, v, f, 0.01)
     np.testing.assert_allclose(out[0], [0.51, 0.45, 0.0], atol=1e-12)
+
+
+def _surface_inside_fraction(v, f, body_v, body_f, n=20000):
+    m = trimesh.Trimesh(v, f, process=False)
+    pts, _ = trimesh.sample.sample_surface(m, n, seed=0)
+    return float(inside_mask(pts, body_v, body_f).mean())
+
+
+def test_push_faces_lifts_faces_that_dip_into_the_body(sphere):
+    """A coarse garment (icosphere subdivision 1, 80 faces) whose corners lie on the body sphere:
+    every corner is on the surface, so the vertex push moves nothing, but each flat face cuts a
+    cap of the ball (its centroid at radius 0.79). Lifting the faces must bring (almost) the whole
+    surface out while moving no corner by more than the cap's depth + margin."""
+    v, f = sphere
+    g = trimesh.creation.icosphere(subdivisions=1, radius=1.0)
+    gv, gf = np.asarray(g.vertices) * 1.0005, np.asarray(g.faces)   # corners just outside
+    margin = 0.003
+    before = _surface_inside_fraction(gv, gf, v, f)
+    assert before > 0.95
+    assert np.array_equal(push_out_of_body(gv, v, f, margin), gv)   # no vertex is inside
+    out = push_faces_out_of_body(gv, gf, v, f, margin, max_rounds=12, max_depth=0.5)
+    after = _surface_inside_fraction(out, gf, v, f)
+    assert after < 0.1 * before
+    move = np.linalg.norm(out - gv, axis=1)
+    centroid_depth = 1.0 - np.linalg.norm(gv[gf].mean(1), axis=1).min()
+    assert move.max() < 2 * (centroid_depth + margin)
+    # it pushes outwards only: every corner ends at least as far from the centre
+    assert np.all(np.linalg.norm(out, axis=1) >= np.linalg.norm(gv, axis=1) - 1e-9)
+
+
+def test_push_faces_leaves_an_outside_surface_alone(sphere):
+    v, f = sphere
+    g = trimesh.creation.icosphere(subdivisions=3, radius=1.2)
+    gv, gf = np.asarray(g.vertices), np.asarray(g.faces)
+    assert np.array_equal(push_faces_out_of_body(gv, gf, v, f, 0.003), gv)
+
+
+def test_push_faces_leaves_deep_faces(sphere):
+    """A face whose samples are deeper than max_depth is left where it is (moving it would tear a
+    spike), while its corners outside stay put too."""
+    v, f = sphere
+    tri = np.array([[1.01, 0.0, 0.0], [-1.01, 0.0, 0.0], [0.0, 1.01, 0.0]])   # a face through the centre
+    out = push_faces_out_of_body(tri, np.array([[0, 1, 2]]), v, f, 0.003, max_depth=0.05)
+    assert np.array_equal(out, tri)

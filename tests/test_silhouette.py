@@ -413,3 +413,28 @@ def test_fit_rejects_bad_inputs(garment):
     with pytest.raises(ValueError):
         SigmaSchedule(start_px=0.0)
     assert SigmaSchedule(2.0, 0.5).at(0, 3) == 2.0 and SigmaSchedule(2.0, 0.5).at(2, 3) == pytest.approx(0.5)
+
+
+def test_fit_with_the_body_keeps_the_garment_out_of_it(garment):
+    """Masks of the skirt shrunk to 80 %: fitted alone it shrinks into a body (a cylinder just
+    inside its waist); with the body's term E_body it stays (nearly all) outside."""
+    trimesh = pytest.importorskip("trimesh")
+    g = garment
+    posed = g["posed"](g["alpha_true"])
+    c = posed.mean(axis=0)
+    mask = hard_silhouette(c + 0.8 * (posed - c), g["faces"], g["camera"])
+    body = trimesh.creation.cylinder(radius=0.155, segment=(np.array([0, 0, 0.35]), np.array([0, 0, 0.95])),
+                                     sections=64)
+    bv, bf = np.asarray(body.vertices), np.asarray(body.faces)
+
+    def inside(vertices):
+        r = np.linalg.norm(vertices[:, :2], axis=1)
+        return float(((r < 0.155) & (vertices[:, 2] > 0.35) & (vertices[:, 2] < 0.95)).mean())
+
+    alone = _fit(g, g["alpha_true"], mask, mask)
+    worn = fit_silhouette(g["mean"], g["components"], g["alpha_true"], g["stds"], g["shape_disp"], g["transforms"],
+                          g["faces"], g["camera"], mask, mask, SilhouetteFitConfig(), bv, bf)
+    assert inside(posed) == 0.0
+    assert inside(alone.vertices_world) > 0.02         # without the body its waist sinks in (4 %)
+    assert inside(worn.vertices_world) < 0.005
+    assert worn.iou_visible_after > 0.8                # measured 0.85 (alone 0.95: the body costs IoU)

@@ -72,17 +72,23 @@ def pose_garment(vertices_mean: np.ndarray, faces: np.ndarray, ctx: BodyContext,
 
 
 def resolve_collisions(vertices: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
-                       margin: float = COLLISION_MARGIN_M) -> np.ndarray:
+                       margin: float = COLLISION_MARGIN_M, faces: np.ndarray | None = None) -> np.ndarray:
     """Push garment vertices that ended inside the posed body onto its surface + ``margin`` (paper:
-    collisions resolved at the end of the composition).
+    collisions resolved at the end of the composition). With the garment's ``faces``, the faces
+    that still dip into the body between their corners are lifted too
+    (``geometry.collision.push_faces_out_of_body``): reconstruction passes them, so that the body
+    does not show through a garment; the dataset (``synth``) does not, its simulated garments are
+    finely tessellated and its figures were measured without.
 
     Known limit: where the posed body overlaps itself (a hand resting on the hip), a point pushed
     onto one part's surface can still be inside the other part; such points (a few per thousand
     in those poses) are left rather than moved centimetres away, which would tear spikes.
     """
-    from garverse.geometry.collision import push_out_of_body
+    from garverse.geometry.collision import push_faces_out_of_body, push_out_of_body
 
-    return push_out_of_body(vertices, body_vertices, body_faces, margin)
+    if faces is None:
+        return push_out_of_body(vertices, body_vertices, body_faces, margin)
+    return push_faces_out_of_body(vertices, faces, body_vertices, body_faces, margin)
 
 
 #: Gap [m] kept between an outer garment and the garment under it.

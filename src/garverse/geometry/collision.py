@@ -72,6 +72,7 @@ def push_out_of_body(
     margin: float,
     max_rounds: int = 3,
     clearance: float | None = None,
+    max_depth: float | None = None,
 ) -> np.ndarray:
     """Move points that are inside the body onto its surface plus ``margin`` along the surface normal.
 
@@ -88,6 +89,9 @@ def push_out_of_body(
         points: (N, 3) float, world metres.
         body_vertices: (V, 3) float, world metres; body_faces: (F, 3) int, outward winding.
         margin: distance [m] outside the surface for pushed points (>= 0).
+        max_depth: when given, an inside point farther than this [m] from the surface is left
+            where it is (a garment vertex deep inside, e.g. a trouser hem inside a foot of a
+            walking pose, was pushed 12 cm to the nearest skin: a spike).
 
     Returns:
         (N, 3) float64 copy of ``points`` with inside points pushed out.
@@ -107,8 +111,106 @@ def push_out_of_body(
         else:
             idx = np.flatnonzero(bad)
             if len(idx):
-                _, closest, normal = _closest_on_body(out[idx], v, f, bad[idx])
+                dist, closest, normal = _closest_on_body(out[idx], v, f, bad[idx])
+                if max_depth is not None:
+                    shallow = dist <= max_depth
+                    idx, closest, normal = idx[shallow], closest[shallow], normal[shallow]
         if len(idx) == 0:
             break
         out[idx] = closest + margin * normal
     return out
+
+
+#: Barycentric sample points per face tested by :func:`push_faces_out_of_body`: the centroid and
+#: the three edge midpoints (a face whose corners are outside a convex bulge dips in between them).
+FACE_SAMPLE_BARYCENTRICS = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
+
+
+def push_faces_out_of_body(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    body_vertices: np.ndarray,
+    body_faces: np.ndarray,
+    margin: float,
+    max_rounds: int = 4,
+    max_depth: float = 0.03,
+) -> np.ndarray:
+    """:func:`push_out_of_body` for a *surface*: vertices inside the body (at most ``max_depth``
+    deep) are pushed out, then the faces that still dip into it between their corners are lifted.
+
+    Pushing only the vertices leaves a garment whose corners sit ``margin`` above the skin while
+    its faces cut through it wherever the body bulges more than ``margin`` across one face (a
+    chest under a 2 cm tessellation): the rendered body shows through the garment. Each round
+    samples every face at :data:`FACE_SAMPLE_BARYCENTRICS`; a sample inside the body (winding
+    number > 0.5) at depth d <= ``max_depth`` asks for the displacement that puts it at its closest
+    body point + ``margin`` along the outward direction (``_closest_on_body``), and each vertex of
+    its face takes the largest displacement asked of it (moving all corners of a face by one vector
+    moves its samples by that vector; the rounds settle the rest). Deeper samples, and samples
+    whose pushed position is inside the body again (between thighs that touch), are left, as
+    ``push_out_of_body`` leaves points inside two overlapping body parts: moving them would tear
+    spikes. No library has a
+    face-level push-out (libigl and trimesh test points), hence this.
+
+    Args:
+        vertices: (N, 3) float, world metres; faces: (F, 3) int garment faces.
+        body_vertices: (V, 3), body_faces: (G, 3) outward winding, world metres.
+        margin: distance [m] outside the surface for pushed points (>= 0).
+        max_rounds: face rounds after the vertex push-out.
+        max_depth: deepest vertex [m] pushed out and deepest sample a face is lifted for.
+    Returns:
+        (N, 3) float64 vertices; unchanged where no vertex and no face sample is inside.
+    """
+    out = push_out_of_body(vertices, body_vertices, body_faces, margin, max_depth=max_depth)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(out) == 0 or len(f) == 0:
+        return out
+    v = np.ascontiguousarray(body_vertices, dtype=np.float64)
+    bf = np.ascontiguousarray(body_faces, dtype=np.int64)
+    k = len(FACE_SAMPLE_BARYCENTRICS)
+    start = out.copy()
+    for _ in range(max_rounds):
+        samples = np.einsum("sk,fkd->fsd", FACE_SAMPLE_BARYCENTRICS, out[f]).reshape(-1, 3)
+        idx = np.flatnonzero(inside_mask(samples, v, bf))
+        if len(idx) == 0:
+            break
+        dist, closest, normal = _closest_on_body(samples[idx], v, bf, np.ones(len(idx), dtype=bool))
+        target = closest + margin * normal
+        # a sample pushed out of one body part into another (thighs, an arm at the side) is left
+        keep = (dist <= max_depth) & ~inside_mask(target, v, bf)
+        if not keep.any():
+            break
+        idx, disp = idx[keep], (target - samples[idx])[keep]
+        # every corner of the sample's face, with that displacement; the largest one per vertex wins
+        corner = f[idx // k].ravel()
+        disp3 = np.repeat(disp, 3, axis=0)
+        size = np.linalg.norm(disp3, axis=1)
+        order = np.lexsort((-size, corner))  # by vertex, largest displacement first
+        first = np.r_[True, corner[order][1:] != corner[order][:-1]]
+        chosen = order[first]
+        vid, step = corner[chosen], disp3[chosen]
+        # the lifts of all rounds together stay within max_depth + margin of the vertex push's result
+        # (a trouser leg posed through a shin is not pulled round it, round after round)
+        ok = np.linalg.norm(out[vid] + step - start[vid], axis=1) <= max_depth + margin
+        if not ok.any():
+            break
+        out[vid[ok]] += step[ok]
+    return out
+
+
+def surface_inside_fraction(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray,
+                            body_faces: np.ndarray) -> float:
+    """The share of a surface's area inside the body: each face's area times the share of its
+    :data:`FACE_SAMPLE_BARYCENTRICS` samples inside (winding number > 0.5), over the total area
+    (0 for an empty or zero-area surface). Deterministic, unlike random surface samples."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(f) == 0:
+        return 0.0
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = float(area.sum())
+    if total <= 0:
+        return 0.0
+    samples = np.einsum("sk,fkd->fsd", FACE_SAMPLE_BARYCENTRICS, tri).reshape(-1, 3)
+    share = inside_mask(samples, body_vertices, body_faces).reshape(len(f), -1).mean(axis=1)
+    return float((area * share).sum() / total)

@@ -435,7 +435,7 @@ def refine_person(rec, config: FineConfig, register: Registrar | None):
             garments.append(dataclasses.replace(g, fine_skipped=str(exc)))
             worn.append(coarse)
             continue
-        posed = resolve_collisions(fine.mesh.vertices, rec.body_vertices_posed, body_faces)
+        posed = resolve_collisions(fine.mesh.vertices, rec.body_vertices_posed, body_faces, faces=g.faces)
         for inner in worn:  # worn over the garments put on before it (their final meshes)
             posed = layer_over(posed, inner.vertices, inner.faces)
         rest = inverse_lbs(torch.as_tensor(posed)[None], torch.as_tensor(g.skin_weights), bone_t)[0].numpy()

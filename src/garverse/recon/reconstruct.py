@@ -228,7 +228,7 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
             try:
                 fitted = fit_garment_silhouette(g_tpose, coefficients, pca, tr, ctx, mean, bone_t, faces,
                                                 res.fit.camera, *res.masks.for_category(g.category, g.region),
-                                                config.silhouette_fit)
+                                                config.silhouette_fit, body_posed, body.faces)
             except ValueError as exc:  # e.g. an empty visible mask: nothing to fit to
                 skipped = str(exc)
             else:
@@ -242,7 +242,7 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
                        "scale": round(float(fitted.scale), 5), "iterations": fitted.num_iterations,
                        "seconds": round(fitted.seconds, 3)}
             timings[f"fit.{g.category}"] = time.perf_counter() - t_fit
-        posed = resolve_collisions(posed, body_posed, body.faces)
+        posed = resolve_collisions(posed, body_posed, body.faces, faces=faces)
         for inner in posed_so_far:  # worn over the garments put on before it
             posed = layer_over(posed, inner.vertices, inner.faces)
         w = torch.as_tensor(tr.skin_weights)
@@ -288,7 +288,8 @@ def estimate_coarse(estimator, res: BodyStageResult, guess: GarmentGuess) -> tup
 
 def fit_garment_silhouette(g_tpose: np.ndarray, coefficients: np.ndarray | None, pca, skinning, ctx, mean,
                            bone_transforms, faces, camera, mask_visible: np.ndarray, mask_amodal: np.ndarray,
-                           config: SilhouetteFitConfig):
+                           config: SilhouetteFitConfig, body_vertices: np.ndarray | None = None,
+                           body_faces: np.ndarray | None = None):
     """Step 4: the silhouette fit of one posed garment to its visible / amodal masks (``camera``'s
     pixels). With a PCA model (``pca`` = (GarmentPCA, (K,) per-component stds)) its coefficients are
     free, starting from ``coefficients``; without one (None), ``g_tpose`` is the whole model (no
@@ -308,7 +309,7 @@ def fit_garment_silhouette(g_tpose: np.ndarray, coefficients: np.ndarray | None,
         stds = np.zeros(0)
         mean_rest, comps, alpha0 = g_tpose, np.zeros((0, *g_tpose.shape)), np.zeros(0)
     return fit_silhouette(mean_rest, comps, alpha0, stds, shape_disp, blended, faces, camera, mask_visible,
-                          mask_amodal | mask_visible, config)
+                          mask_amodal | mask_visible, config, body_vertices, body_faces)
 
 
 # ------------------------------------------------------------------------------------------ output
@@ -398,6 +399,7 @@ def write_person(rec: PersonReconstruction, out_dir: str | os.PathLike, config: 
     from garverse.io.mesh_io import write_mesh
     from garverse.io.records import write_png
     from garverse.garment.templates import get_template
+    from garverse.geometry.collision import surface_inside_fraction
 
     t = time.perf_counter()
     body = get_body()
@@ -448,6 +450,8 @@ def write_person(rec: PersonReconstruction, out_dir: str | os.PathLike, config: 
                 "coefficients": None if g.coefficients is None else [float(a) for a in g.coefficients],
                 "silhouette_iou": {k2: round(v, 4) for k2, v in ious[k].items()},
                 "silhouette_fit": g.fit, "silhouette_fit_skipped": g.fit_skipped,
+                "inside_body": round(surface_inside_fraction(g.vertices_posed, g.faces, rec.body_vertices_posed,
+                                                             body.faces), 5),
                 "level": g.level, "fine": g.fine, "fine_skipped": g.fine_skipped,
                 "files": {kind: F.garment(c, kind) for kind in kinds},
                 "boundaries": {b.name: b.vertex_indices.tolist() for b in tmpl.boundaries},

@@ -8,10 +8,14 @@ with the shape displacement B~_s and the per-vertex blended transforms A = sum_j
     P(alpha) = A [mean + sum_k alpha_k U_k + B~_s; 1]  =  P_0 + sum_k alpha_k A_R U_k
     X(alpha, t, s) = c + s (P(alpha) - c) + t        (c: centroid of the initial posed garment, fixed)
 
+with t in the plane normal to the camera ray through c (``translation_along_ray`` off, the default:
+a silhouette does not tell depth, and a free depth shift sank garments into the body).
+
 The energy, minimised by Adam over z = alpha / sigma_alpha, t / sigma_t and log(s) / sigma_s (each
 parameter in units of its prior's std, so one learning rate suits all):
 
     E = w_sil E_sil + w_coef sum_k (alpha_k / sigma_k)^2 + w_place (|t|^2 / sigma_t^2 + log(s)^2 / sigma_s^2)
+        + w_body E_body
 
 with sigma_k the PCA component's std (singular value / sqrt(N - 1)). E_sil is a soft IoU over the
 pixels whose answer is known, with S the soft silhouette (``render.soft_silhouette``) at the fit
@@ -22,6 +26,14 @@ raster and per fit pixel v = fraction visible, o = fraction outside the amodal m
 i.e. 1 - IoU of S with the visible set, where the union counts S only outside the amodal mask:
 visible pixels should be covered, pixels outside the amodal mask should not be, and hidden pixels
 (amodal but not visible: behind an arm or another garment) count neither way. docs/silhouette.md.
+
+E_body (beyond the paper, when the posed body is given) keeps the garment on the body: the silhouette
+does not see the body, and fitted without it the garment sank into the body where the mask is
+narrower than the fitted body (27 % of a top's surface inside on a CCP photo, against 7.5 % before
+the fit). Per garment vertex x_i, b_i is its nearest posed body vertex (re-found every iteration)
+and n_i that vertex's outward normal; d_i = (x_i - b_i) . n_i is its height above the skin and
+
+    E_body = mean_i relu(m - d_i)^2 / (1 cm)^2,      m = ``body_margin_m``.
 """
 
 from __future__ import annotations
@@ -88,6 +100,13 @@ class SilhouetteFitConfig:
     """sigma_s: the log scale correction's prior std."""
     free_translation: bool = True
     """Fit a translation (3,) in world metres."""
+    translation_along_ray: bool = False
+    """Let the translation move the garment along the camera ray through its centre too. Off: the
+    translation stays in the plane normal to that ray. A silhouette hardly sees depth (a shift
+    along the ray only rescales the outline a little, which the scale does as well), and fitted
+    freely the shift drifted 2-3 cm away from the camera on real photos, sinking the garment's
+    front into the body (the chest showing through a top); the body fit has placed the body in
+    depth already, and the garment is worn on it."""
     free_scale: bool = True
     """Fit a uniform scale about the initial garment's centroid."""
     max_side_px: int = 192
@@ -101,12 +120,19 @@ class SilhouetteFitConfig:
     """Where a face's coverage falls off inside it: "contour" edges only, or "all" edges (SoftRas)."""
     cutoff_sigmas: float = CUTOFF_SIGMAS
     """How far past each face's box the soft rasteriser looks, in sigmas."""
+    body_weight: float = 0.1
+    """w_body, on E_body (module docstring; only when the fit is given the posed body): the mean
+    over the garment's vertices of (depth below ``body_margin_m`` / 1 cm)^2."""
+    body_margin_m: float = 0.003
+    """Clearance [m] from the skin below which E_body starts (the collision push-out's margin)."""
 
     def __post_init__(self) -> None:
         if self.iterations < 0 or self.learning_rate <= 0 or self.final_learning_rate <= 0 or self.max_side_px < 1:
             raise ValueError("need iterations >= 0, learning rates > 0, max_side_px >= 1")
         if self.translation_prior_m <= 0 or self.log_scale_prior <= 0:
             raise ValueError("prior stds must be > 0")
+        if self.body_weight < 0 or self.body_margin_m < 0:
+            raise ValueError("need body_weight >= 0 and body_margin_m >= 0")
 
 
 @dataclass(frozen=True)
@@ -199,7 +225,8 @@ def soft_iou_loss(silhouette: torch.Tensor, visible: torch.Tensor, outside: torc
 def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficients_init: np.ndarray,
                    component_stds: np.ndarray, shape_displacement: np.ndarray, blended_transforms: np.ndarray,
                    faces: np.ndarray, camera: PerspectiveCamera, mask_visible: np.ndarray, mask_amodal: np.ndarray,
-                   config: SilhouetteFitConfig = SilhouetteFitConfig()) -> SilhouetteFitResult:
+                   config: SilhouetteFitConfig = SilhouetteFitConfig(), body_vertices: np.ndarray | None = None,
+                   body_faces: np.ndarray | None = None) -> SilhouetteFitResult:
     """Fit PCA coefficients, a translation and a scale of a posed garment to its masks (module docstring).
 
     Args:
@@ -214,6 +241,8 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
         mask_amodal: same shape, bool: visible plus where it is hidden (behind arms, another
             garment); a visible pixel is taken as amodal too.
         config: settings.
+        body_vertices, body_faces: the posed body (world metres, outward winding), for E_body;
+            None: no body term.
     Returns:
         The fitted garment and its before / after IoUs.
     Raises:
@@ -239,19 +268,44 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
     centre_np = initial.mean(axis=0)
     centre = torch.as_tensor(centre_np, dtype=dt)
     z = torch.tensor(alpha0 / stds, dtype=dt, requires_grad=True)
-    t_norm = torch.zeros(3, dtype=dt, requires_grad=config.free_translation)
+    t_norm = torch.zeros(3 if config.translation_along_ray else 2, dtype=dt, requires_grad=config.free_translation)
     s_norm = torch.zeros((), dtype=dt, requires_grad=config.free_scale)
     faces_t = torch.as_tensor(np.asarray(faces), dtype=torch.long)
 
+    # the translation's basis: world axes, or two axes normal to the camera ray through the centre
+    if config.translation_along_ray:
+        t_basis_np = np.eye(3)
+    else:
+        ray = centre_np - camera.center_world
+        ray = ray / np.linalg.norm(ray)
+        across = camera.world_to_camera[0, :3] - (camera.world_to_camera[0, :3] @ ray) * ray  # the image's x
+        across = across / np.linalg.norm(across)
+        t_basis_np = np.stack([across, np.cross(ray, across)])  # (2, 3) orthonormal rows
+    t_basis = torch.as_tensor(t_basis_np, dtype=dt)
+
     def place(z_, t_, s_):
         posed = p0 + (z_ @ basis).reshape(p0.shape)
-        return centre + torch.exp(s_ * config.log_scale_prior) * (posed - centre) + t_ * config.translation_prior_m
+        return centre + torch.exp(s_ * config.log_scale_prior) * (posed - centre) + (t_ @ t_basis) * config.translation_prior_m
 
     def hard_ious(vertices: np.ndarray) -> tuple[float, float]:
         m = hard_silhouette(vertices, faces, camera)
         return mask_iou(m, vis), mask_iou(m, amo | vis)
 
     iou_vis0, iou_amo0 = hard_ious(initial)
+    body_term = None
+    if body_vertices is not None and config.body_weight > 0:
+        from scipy.spatial import cKDTree
+
+        from garverse.geometry.normals import vertex_normals
+
+        bv = np.asarray(body_vertices, dtype=np.float64)
+        body_tree, body_n = cKDTree(bv), vertex_normals(bv, np.asarray(body_faces))
+        bv_t, bn_t = torch.as_tensor(bv, dtype=dt), torch.as_tensor(body_n, dtype=dt)
+
+        def body_term(x: torch.Tensor) -> torch.Tensor:
+            near = torch.as_tensor(body_tree.query(x.detach().double().numpy())[1])
+            height = ((x - bv_t[near]) * bn_t[near]).sum(-1)
+            return (torch.relu(config.body_margin_m - height) / 0.01).pow(2).mean()
     params = [p for p in (z, t_norm, s_norm) if p.requires_grad]
     opt = torch.optim.Adam(params, lr=config.learning_rate)
     lr_decay = (config.final_learning_rate / config.learning_rate) ** (1.0 / max(config.iterations - 1, 1))
@@ -260,11 +314,14 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
     for it in range(config.iterations):
         sigma = config.sigma.at(it, config.iterations)
         opt.zero_grad()
-        sil = soft_silhouette(place(z, t_norm, s_norm), faces_t, targets.camera, targets.size, sigma,
+        x = place(z, t_norm, s_norm)
+        sil = soft_silhouette(x, faces_t, targets.camera, targets.size, sigma,
                               edges=config.edges, aggregation=config.aggregation, cutoff_sigmas=config.cutoff_sigmas)
         loss = (config.silhouette_weight * soft_iou_loss(sil, targets.visible, targets.outside)
                 + config.coefficient_prior_weight * (z * z).sum()
                 + config.placement_prior_weight * ((t_norm * t_norm).sum() + s_norm * s_norm))
+        if body_term is not None:
+            loss = loss + config.body_weight * body_term(x)
         loss.backward()
         opt.step()
         sched.step()
@@ -272,7 +329,7 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
 
     # the fitted parameters, with the returned mesh evaluated in float64
     alpha = z.detach().double().numpy() * stds
-    translation = t_norm.detach().double().numpy() * config.translation_prior_m
+    translation = (t_norm.detach().double().numpy() @ t_basis_np) * config.translation_prior_m
     scale = math.exp(float(s_norm.detach()) * config.log_scale_prior)
     vertices = centre_np + scale * (posed_mean + np.tensordot(alpha, posed_comps, axes=1) - centre_np) + translation
     iou_vis1, iou_amo1 = hard_ious(vertices)
