@@ -12,7 +12,8 @@ ground truth M_D:
 - ``coarse``: M_P itself.
 - ``fine``: the whole fine level, ``recon.fine.refine_garment`` (predicted normals, the implicit
   surface M_I in the narrow band around M_P, predicted boundary curves, registration of M_P onto
-  M_I with ``register.curve_targets.register_to_curves``), pushed out of the true body as
+  M_I with ``register.curve_targets.register_to_curves``; the true body filled into M_I where M_P
+  encloses it, ``recon.fine_surface.worn_on_body``, unless ``--no-body-fill``), pushed out of the true body as
   ``recon.fine.refine_person`` does: template topology.
 - ``implicit_unregistered``: the same run's M_I as marching cubes gives it, unregistered (closed,
   hole-capped, topology lost: what the official code outputs; no boundary loops, so no boundary IoU).
@@ -36,7 +37,7 @@ refine (``refine_garment``'s ``ValueError``: empty surface, failed registration)
     .venv/bin/python benchmarks/bench_fine.py SYNTH_DIR --normal-model N --implicit-model I --boundary-model B
         [--implicit-no-prior-model I0] [--implicit-no-normals-model I1] [--boundary-2d-model B2]
         [--dense] [--limit N] [--categories skirt pant] [--views 1] [--voxel-mm 8] [--band-mm 40]
-        [--registration full|quick|refine] [--samples 100000] [--no-prior-extraction dense|band]
+        [--registration full|quick|refine] [--samples 100000] [--no-prior-extraction dense|band] [--no-body-fill]
 
 The ablation networks are trained by ``garverse train implicit --no-coarse-prior`` /
 ``--no-normals`` and ``garverse train boundary --no-triplane`` (docs/training.md).
@@ -218,6 +219,9 @@ def main() -> None:
     ap.add_argument("--boundary-2d-model", default=None, help="garverse train boundary --no-triplane checkpoint")
     ap.add_argument("--no-prior-extraction", choices=("dense", "band"), default="dense",
                     help="the no-prior M_I on every voxel (default) or in the band around M_P")
+    ap.add_argument("--no-body-fill", action="store_true",
+                    help="M_I from the network alone (default: the true body filled in where M_P encloses it, "
+                         "as reconstruct does: recon.fine_surface.worn_on_body)")
     ap.add_argument("--dense", action="store_true", help="also the full network's M_I on a dense grid")
     ap.add_argument("--dense-voxel-mm", type=float, default=None, help="voxel of --dense (default: --voxel-mm)")
     ap.add_argument("--voxel-mm", type=float, default=None, help="marching-cubes voxel (default FineConfig's)")
@@ -325,7 +329,9 @@ def main() -> None:
                 amodal = view.mask_amodal | vis
                 for variant, (models_v, cfg_v) in runs.items():
                     try:
-                        fine = refine_garment(view.image, (vis, amodal), view.camera, coarse, cat, models_v, cfg_v)
+                        fine = refine_garment(view.image, (vis, amodal), view.camera, coarse, cat, models_v, cfg_v,
+                                              None if args.no_body_fill else
+                                              TriMesh(item.body_posed.vertices, item.body_posed.faces))
                     except ValueError as exc:
                         print(json.dumps({**where, "variant": variant, "failed": str(exc)}), flush=True)
                         lost = [variant]

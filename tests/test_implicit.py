@@ -22,7 +22,7 @@ from garverse.models.implicit import (NORMAL_CHANNELS, NUM_INPUT_CHANNELS, NUM_P
                                       CoarsePrior, ImplicitSurface, ImplicitView, coarse_prior, implicit_input,
                                       load_implicit_surface, point_scale_m, query_features, query_occupancy,
                                       sample_features)
-from garverse.recon.fine_surface import (band_occupancy, band_occupancy_reference, extract_band_surface,
+from garverse.recon.fine_surface import (band_occupancy, band_occupancy_reference, extract_band_surface, worn_on_body,
                                          extract_surface)
 from garverse.train.implicit import (IMPLICIT_PRESETS, ImplicitSampling, implicit_loss, implicit_metrics,
                                      load_implicit_dataset, occupancy_iou, sample_query_points, train_implicit)
@@ -222,6 +222,24 @@ def test_narrow_band_extraction_recovers_a_sphere_with_fewer_queries():
         assert volume == pytest.approx(4.0 / 3.0 * math.pi * r_true ** 3, rel=0.02)
     assert chamfer_distance_mm(band.mesh, _sphere(r_true), num_samples=20000) < 2.0
     assert chamfer_distance_mm(band.mesh, dense.mesh, num_samples=20000) < 0.5
+
+
+def test_worn_on_body_fills_the_body_inside_the_coarse_garment():
+    """A network that sank to a 0.2 m sphere inside a 0.25 m body, under a 0.3 m coarse garment:
+    with the body filled in, the level set is the body's (the garment cannot cut into it); a
+    network surface outside the body is left as it is."""
+    body, coarse = _sphere(0.25), _sphere(0.3)
+    sunk = extract_band_surface(worn_on_body(_sphere_occupancy(0.2), body), coarse, 0.12, 0.01)
+    radii = np.linalg.norm(sunk.mesh.vertices, axis=1)
+    assert np.abs(radii - 0.25).max() < 0.6 * 0.01
+    outside = extract_band_surface(worn_on_body(_sphere_occupancy(0.29), body), coarse, 0.12, 0.01)
+    plain = extract_band_surface(_sphere_occupancy(0.29), coarse, 0.12, 0.01)
+    np.testing.assert_array_equal(outside.mesh.vertices, plain.mesh.vertices)
+    # outside the coarse garment the body is not the garment's: a body sphere beside it stays empty
+    fn = worn_on_body(lambda p, prior: np.zeros(len(p)), TriMesh(body.vertices + [0.6, 0.0, 0.0], body.faces))
+    p = np.array([[0.6, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    prior = coarse_prior(p, coarse, is_closed=True)
+    np.testing.assert_array_equal(fn(p, prior), [0.0, 0.0])
 
 
 def test_an_untrained_network_extracts_the_coarse_garment():

@@ -310,8 +310,8 @@ def boundary_inputs(boundary_model: LoadedBoundaryPredictor, rgb: np.ndarray, ma
 
 
 def refine_garment(photo_rgb: np.ndarray, masks: tuple[np.ndarray, np.ndarray], camera: PerspectiveCamera,
-                   coarse: TriMesh, category: str, models: FineModels, config: FineConfig = FineConfig()
-                   ) -> FineGarment:
+                   coarse: TriMesh, category: str, models: FineModels, config: FineConfig = FineConfig(),
+                   body: TriMesh | None = None) -> FineGarment:
     """The fine garment of one posed coarse garment (module docstring, steps 1-4).
 
     Args:
@@ -321,6 +321,8 @@ def refine_garment(photo_rgb: np.ndarray, masks: tuple[np.ndarray, np.ndarray], 
         camera: the photo's camera (OpenCV, pixels of ``photo_rgb``).
         coarse: the posed coarse garment M_P in ``category``'s template topology (world, metres).
         models: :func:`load_fine_models`.
+        body: the posed body (world metres), filled into M_I where M_P encloses it
+            (``recon.fine_surface.worn_on_body``); None: the network's surface alone.
     Returns:
         :class:`FineGarment`. Raises ``ValueError`` when it cannot be refined (an empty mask, an empty
         or unusable fine surface: ``register.RegistrationInputError`` is one, a non-finite result).
@@ -354,7 +356,7 @@ def refine_garment(photo_rgb: np.ndarray, masks: tuple[np.ndarray, np.ndarray], 
     view = implicit_view(photo_rgb, vis, amodal, front, back, camera, coarse.vertices, icfg)
     timings["implicit_view"] = time.perf_counter() - t
     t = time.perf_counter()
-    fine = extract_surface(imodel, view, coarse, band_m=config.band_m, voxel_m=config.voxel_m)
+    fine = extract_surface(imodel, view, coarse, band_m=config.band_m, voxel_m=config.voxel_m, body=body)
     timings["surface"] = time.perf_counter() - t
     if fine.mesh.num_faces == 0:
         raise ValueError(f"{category}: the implicit surface is empty (no level set in the band)")
@@ -429,7 +431,8 @@ def refine_person(rec, config: FineConfig, register: Registrar | None):
         coarse = TriMesh(g.vertices_posed, g.faces)
         try:
             fine = refine_garment(res.image.rgb, res.masks.for_category(g.guess.category, g.guess.region),
-                                  res.fit.camera, coarse, g.guess.category, models, config)
+                                  res.fit.camera, coarse, g.guess.category, models, config,
+                                  TriMesh(rec.body_vertices_posed, body_faces))
         except ValueError as exc:
             log.warning("%s: fine level skipped: %s", g.guess.category, exc)
             garments.append(dataclasses.replace(g, fine_skipped=str(exc)))

@@ -190,14 +190,37 @@ def extract_band_surface(occupancy_fn: OccupancyFn, coarse_mesh: TriMesh, band_m
                        tuple(grid.occupancy.shape), grid.origin_m, grid.voxel_m, float(band_m))
 
 
+def worn_on_body(occupancy_fn: OccupancyFn, body: TriMesh) -> OccupancyFn:
+    """``occupancy_fn`` with the body filled in: a point inside capped M_P (prior d < 0) and inside
+    the posed ``body`` (world metres, outward winding; winding number > 0.5) is occupied, whatever
+    the network says. A garment worn over the body encloses the body parts its coarse garment
+    encloses, so the fine surface may not cut into them; on real photos the network's surface sank
+    into the shoulders and lost short sleeves (the registration then pulled the sleeves onto the
+    arms as frills). Only the points the network calls outside are tested against the body."""
+    from garverse.geometry.collision import inside_mask
+
+    bv, bf = np.asarray(body.vertices, dtype=np.float64), np.asarray(body.faces, dtype=np.int64)
+
+    def fn(points: np.ndarray, prior: CoarsePrior) -> np.ndarray:
+        occ = np.array(occupancy_fn(points, prior), dtype=np.float64, copy=True)
+        ask = np.flatnonzero((prior.signed_distance_m < 0) & (occ < 1.0))
+        if len(ask):
+            inside = inside_mask(points[ask], bv, bf)
+            occ[ask[inside]] = 1.0
+        return occ
+
+    return fn
+
+
 def extract_surface(model: ImplicitSurface, view: ImplicitView, coarse_mesh: TriMesh, band_m: float = 0.05,
                     voxel_m: float = 0.005, *, padding_m: float | None = None, block_voxels: int = 4,
-                    level: float = 0.5, chunk_points: int = 65536) -> FineSurface:
+                    level: float = 0.5, chunk_points: int = 65536, body: TriMesh | None = None) -> FineSurface:
     """M_I of a trained :class:`~garverse.models.implicit.ImplicitSurface` on one image
     (``view``: ``models.implicit.implicit_view``), the network evaluated only within ``band_m``
     (metres) of the posed coarse garment ``coarse_mesh`` M_P (world, metres, open) on a
-    ``voxel_m`` grid; ``band_m = math.inf`` for the dense evaluation. The image is encoded once;
-    the model is put in eval mode."""
+    ``voxel_m`` grid; ``band_m = math.inf`` for the dense evaluation. With the posed ``body``, the
+    body inside M_P is filled in (:func:`worn_on_body`). The image is encoded once; the model is
+    put in eval mode."""
     import torch
 
     model.eval()
@@ -208,5 +231,7 @@ def extract_surface(model: ImplicitSurface, view: ImplicitView, coarse_mesh: Tri
     def occupancy_fn(points: np.ndarray, prior: CoarsePrior) -> np.ndarray:
         return query_occupancy(model, view, points, prior, chunk_points, features)
 
+    if body is not None:
+        occupancy_fn = worn_on_body(occupancy_fn, body)
     return extract_band_surface(occupancy_fn, coarse_mesh, band_m, voxel_m, padding_m=padding_m,
                                 block_voxels=block_voxels, level=level, chunk_points=chunk_points)
