@@ -126,6 +126,24 @@ def push_out_of_body(
 FACE_SAMPLE_BARYCENTRICS = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
 
 
+def face_samples(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F * S, 3) points of every face at :data:`FACE_SAMPLE_BARYCENTRICS` (face-major)."""
+    return np.einsum("sk,fkd->fsd", FACE_SAMPLE_BARYCENTRICS, vertices[faces]).reshape(-1, 3)
+
+
+def largest_corner_steps(faces: np.ndarray, face_index: np.ndarray, displacement: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Each face sample's ``displacement`` (S, 3) asked of every corner of its face
+    (``face_index`` (S,)): per vertex asked, the largest one. Returns (vertex ids (U,), their steps
+    (U, 3))."""
+    corner = faces[face_index].ravel()
+    disp3 = np.repeat(displacement, 3, axis=0)
+    order = np.lexsort((-np.linalg.norm(disp3, axis=1), corner))  # by vertex, largest first
+    first = np.r_[True, corner[order][1:] != corner[order][:-1]]
+    chosen = order[first]
+    return corner[chosen], disp3[chosen]
+
+
 def push_faces_out_of_body(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -169,7 +187,7 @@ def push_faces_out_of_body(
     k = len(FACE_SAMPLE_BARYCENTRICS)
     start = out.copy()
     for _ in range(max_rounds):
-        samples = np.einsum("sk,fkd->fsd", FACE_SAMPLE_BARYCENTRICS, out[f]).reshape(-1, 3)
+        samples = face_samples(out, f)
         idx = np.flatnonzero(inside_mask(samples, v, bf))
         if len(idx) == 0:
             break
@@ -180,14 +198,7 @@ def push_faces_out_of_body(
         if not keep.any():
             break
         idx, disp = idx[keep], (target - samples[idx])[keep]
-        # every corner of the sample's face, with that displacement; the largest one per vertex wins
-        corner = f[idx // k].ravel()
-        disp3 = np.repeat(disp, 3, axis=0)
-        size = np.linalg.norm(disp3, axis=1)
-        order = np.lexsort((-size, corner))  # by vertex, largest displacement first
-        first = np.r_[True, corner[order][1:] != corner[order][:-1]]
-        chosen = order[first]
-        vid, step = corner[chosen], disp3[chosen]
+        vid, step = largest_corner_steps(f, idx // k, disp)
         # the lifts of all rounds together stay within max_depth + margin of the vertex push's result
         # (a trouser leg posed through a shin is not pulled round it, round after round)
         ok = np.linalg.norm(out[vid] + step - start[vid], axis=1) <= max_depth + margin
@@ -211,6 +222,6 @@ def surface_inside_fraction(vertices: np.ndarray, faces: np.ndarray, body_vertic
     total = float(area.sum())
     if total <= 0:
         return 0.0
-    samples = np.einsum("sk,fkd->fsd", FACE_SAMPLE_BARYCENTRICS, tri).reshape(-1, 3)
+    samples = face_samples(v, f)
     share = inside_mask(samples, body_vertices, body_faces).reshape(len(f), -1).mean(axis=1)
     return float((area * share).sum() / total)
