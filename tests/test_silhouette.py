@@ -347,6 +347,9 @@ def test_fit_recovers_known_coefficients_and_translation(garment):
     assert r.iou_visible_after > r.iou_visible_before and r.iou_visible_after > FIT_MIN_IOU
     assert r.iou_amodal_after == pytest.approx(r.iou_visible_after)
     assert np.linalg.norm(r.translation_m - t_true) < FIT_MAX_TRANSLATION_ERROR_M
+    # the translation stays normal to the camera ray through the initial centroid (no depth drift)
+    ray = g["posed"](alpha0).mean(axis=0) - g["camera"].center_world
+    assert abs(r.translation_m @ ray) / np.linalg.norm(ray) < 1e-6
     err = lambda a: np.linalg.norm((a - g["alpha_true"]) / g["stds"])  # noqa: E731
     assert err(r.coefficients) < 0.5 * err(alpha0)
     assert r.loss_history.shape == (r.num_iterations,) and r.loss_history[-1] < r.loss_history[0]
