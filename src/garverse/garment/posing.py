@@ -77,8 +77,8 @@ def resolve_collisions(vertices: np.ndarray, body_vertices: np.ndarray, body_fac
     collisions resolved at the end of the composition). With the garment's ``faces``, the faces
     that still dip into the body between their corners are lifted too
     (``geometry.collision.push_faces_out_of_body``): reconstruction passes them, so that the body
-    does not show through a garment; the dataset (``synth``) does not, its simulated garments are
-    finely tessellated and its figures were measured without.
+    does not show through a garment; the dataset (``synth``) does not, so that its data (and the
+    shipped networks trained on it) stay as they were made.
 
     Known limit: where the posed body overlaps itself (a hand resting on the hip), a point pushed
     onto one part's surface can still be inside the other part; such points (a few per thousand

@@ -166,8 +166,7 @@ def push_faces_out_of_body(
     moves its samples by that vector; the rounds settle the rest). Deeper samples, and samples
     whose pushed position is inside the body again (between thighs that touch), are left, as
     ``push_out_of_body`` leaves points inside two overlapping body parts: moving them would tear
-    spikes. No library has a
-    face-level push-out (libigl and trimesh test points), hence this.
+    spikes. No library has a face-level push-out (libigl and trimesh test points), hence this.
 
     Args:
         vertices: (N, 3) float, world metres; faces: (F, 3) int garment faces.

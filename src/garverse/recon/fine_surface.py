@@ -196,7 +196,8 @@ def worn_on_body(occupancy_fn: OccupancyFn, body: TriMesh) -> OccupancyFn:
     the network says. A garment worn over the body encloses the body parts its coarse garment
     encloses, so the fine surface may not cut into them; on real photos the network's surface sank
     into the shoulders and lost short sleeves (the registration then pulled the sleeves onto the
-    arms as frills). Only the points the network calls outside are tested against the body."""
+    arms as frills). Only the points inside M_P that the network does not already call certainly
+    inside (occupancy < 1) are tested against the body."""
     from garverse.geometry.collision import inside_mask
 
     bv, bf = np.asarray(body.vertices, dtype=np.float64), np.asarray(body.faces, dtype=np.int64)
