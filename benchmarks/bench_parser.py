@@ -65,6 +65,12 @@ def main() -> None:
     ap.add_argument("--split", default="val", choices=("val", "train"))
     ap.add_argument("--parser", default=None, help="parser checkpoint (default: the shipped one)")
     ap.add_argument("--out", default="/tmp/garverse_bench_parser")
+    ap.add_argument("--cut-head", action="store_true",
+                    help="remove each photo's rows above a line a quarter of the way from the shoulders to the "
+                         "mouth (of the intact photo's reading), in the photo and its labels: people cut off "
+                         "at the shoulders")
+    ap.add_argument("--no-head-room", action="store_true",
+                    help="frame the parser on the person's box only (no room made for a head cut off by the frame)")
     args = ap.parse_args()
     from garverse.core.compute import configure_threads
 
@@ -102,6 +108,11 @@ def main() -> None:
     for pid in ids:
         rgb = np.asarray(Image.open(CCP / "images" / f"{pid}.jpg").convert("RGB"))
         lab = np.asarray(Image.open(CCP / "labels" / f"{pid}.png"))
+        if args.cut_head:
+            uv0 = find_people(rgb)[0][0].landmarks_uv
+            shoulder_v, mouth_v = min(uv0[11, 1], uv0[12, 1]), max(uv0[9, 1], uv0[10, 1])
+            cut = int(max(0, shoulder_v - 0.25 * (shoulder_v - mouth_v)))
+            rgb, lab = np.ascontiguousarray(rgb[cut:]), np.ascontiguousarray(lab[cut:])
         keep = ~np.isin(lab, cats["unclear"])
         gt = {c: np.isin(lab, cats[c]) for c in CATS}
         n_person = max(int((lab != 0).sum()), 1)
@@ -117,7 +128,9 @@ def main() -> None:
             uv, vis, _ = obs.to_body_keypoints()
             pm = _largest_component_near(obs.mask >= MASK_THRESHOLD, obs.landmark_box)
             t = time.perf_counter()
-            parsed = parse_person(parser, rgb, pm, person_box(pm, obs.landmark_box))
+            box = person_box(pm, obs.landmark_box) if args.no_head_room else \
+                person_box(pm, obs.landmark_box, obs.landmarks_uv, obs.visibility)
+            parsed = parse_person(parser, rgb, pm, box)
             times.append(time.perf_counter() - t)
             pred["parser"] = {g.category: g.visible for g in parsed.garments}
             garment_rows += [{"photo": pid, "category": g.category, "confidence": round(g.confidence, 3),

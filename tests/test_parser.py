@@ -336,3 +336,31 @@ def test_dropping_a_garment_does_not_cascade():
     assert [g.category for g in res.garments] == ["top"]
     top = res.garments[0]
     assert top.confidence == pytest.approx(0.9) and top.visible[10:50, 10:50].all()
+
+
+def test_cut_and_hidden_head_augmentation():
+    from garverse.train.parser import ParserAugment, cut_or_hide, labelled_box
+    from garverse.vision.parser import IGNORE_LABEL, PAD_RGB
+
+    rgb = np.full((200, 100, 3), 200, np.uint8)
+    labels = np.zeros((200, 100), np.uint8)
+    labels[20:180, 40:60] = 3  # a person 160 rows tall
+    box = labelled_box(labels)
+    never = ParserAugment()
+    out_rgb, out_lab, out_box = cut_or_hide(rgb, labels, box, never, np.random.default_rng(0))
+    assert out_box == box and (out_rgb == rgb).all() and (out_lab == labels).all()
+    cut = ParserAugment(cut_head_prob=1.0, cut_head_at=(0.25, 0.25))  # the cut 40 rows below the top
+    frames = set()
+    for seed in range(12):
+        r, lab, b = cut_or_hide(rgb, labels, box, cut, np.random.default_rng(seed))
+        assert (r[:60] == PAD_RGB).all() and (r[60:] == 200).all()
+        assert (lab[:60] == 0).all() and (lab[60:] == labels[60:]).all()
+        frames.add(b)
+        assert (rgb[:60] == 200).all()  # the input is not modified
+    assert frames == {box, (40.0, 60.0, 60.0, 180.0)}  # the whole person's frame, or what is left
+    hide = ParserAugment(hide_face_prob=1.0, hide_face_at=(0.0, 0.1))
+    r, lab, b = cut_or_hide(rgb, labels, box, hide, np.random.default_rng(0))
+    hidden = lab == IGNORE_LABEL
+    rows = np.nonzero(hidden.any(1))[0]
+    assert b == box and rows.min() == 20 and rows.max() < 20 + 16 and (r[hidden] == 60).all()
+    assert (np.nonzero(hidden.any(0))[0] == np.arange(40, 60)).all()  # as wide as the head

@@ -127,6 +127,7 @@ def test_find_people_falls_back_to_transformed_frames(monkeypatch):
         return run_pose_transformed(img, pad, flip) if (pad, flip) in answering else None
 
     monkeypatch.setattr(detect, "run_pose", lambda *a, **k: None)
+    monkeypatch.setattr(detect, "_tracked", lambda *a, **k: None)  # the fallback after tracking
     monkeypatch.setattr(detect, "run_pose_transformed", some)
     people, _ = detect.find_people(rgb)
     assert len(people) == 1 and set(tried) == set(detect.FALLBACK_TRANSFORMS)

@@ -80,6 +80,7 @@ class BodyStageResult:
     people_boxes: list
     timings_s: dict
     left_right_corrected: bool = False  # MediaPipe's back-view left/right swap undone
+    tracked: bool = False  # found by tracking the pose network from a region (vision.roi_pose)
 
 
 def _largest_component_near(mask: np.ndarray, box) -> np.ndarray:
@@ -166,23 +167,45 @@ def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageCo
         labels = read_mask(garment_mask_path, image.original_size)
         masks = masks_from_labels(resize_mask(labels, image.size))
     elif config.garment_masks == "parser":
-        masks = parser_masks(image.rgb, person_mask, obs.landmark_box, uv, vis, torso_m, legs_m,
+        # the box (not only the landmarks'): it makes room for a head the frame cut off
+        box = person_box(person_mask, obs.landmark_box, obs.landmarks_uv, obs.visibility)
+        masks = parser_masks(image.rgb, person_mask, box, uv, vis, torso_m, legs_m,
                              config.parser_model)
     else:
         masks = garment_masks(image.rgb, person_mask, uv, vis, torso_m, legs_m)
     timings["garment_masks"] = time.perf_counter() - t
     return BodyStageResult(image, fit, person_mask, masks, uv, vis, len(people),
                            [list(map(float, p.landmark_box)) for p in people], timings,
-                           obs.left_right_corrected)
+                           obs.left_right_corrected, obs.tracked)
 
 
-def person_box(person_mask: np.ndarray, landmark_box) -> tuple[float, float, float, float]:
-    """The box of a person: their landmarks' box and their mask's box together."""
+#: The top of the head lies about this many torso lengths (shoulder midpoint to hip midpoint)
+#: above the shoulder midpoint (anny's adults, upright: 0.55-0.65).
+HEAD_TOP_ABOVE_SHOULDERS = 0.6
+
+
+def person_box(person_mask: np.ndarray, landmark_box, landmarks_uv: np.ndarray | None = None,
+               visibility: np.ndarray | None = None) -> tuple[float, float, float, float]:
+    """The box of a person: their landmarks' box and their mask's box together.
+
+    With the BlazePose landmarks (33) given: when the head is not seen (nose below visibility 0.5)
+    and the person's mask reaches the image's top row, the frame cut the head off, and the box is
+    grown upwards to where the top of the head would be (HEAD_TOP_ABOVE_SHOULDERS): the garment
+    parser then frames the body as it was trained to, on whole people, with grey padding where the
+    head is."""
     x0, y0, x1, y1 = map(float, landmark_box)
     ys, xs = np.nonzero(person_mask)
     if len(ys):
         x0, y0 = min(x0, xs.min()), min(y0, ys.min())
         x1, y1 = max(x1, xs.max() + 1.0), max(y1, ys.max() + 1.0)
+    if landmarks_uv is not None and visibility is not None and len(ys) and ys.min() <= 1:
+        from garverse.vision.person import MP, VISIBILITY_SEEN
+
+        body = [MP[n] for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")]
+        if visibility[MP["nose"]] < VISIBILITY_SEEN and (visibility[body] >= VISIBILITY_SEEN).all():
+            shoulders = landmarks_uv[body[:2]].mean(0)
+            torso = float(np.linalg.norm(shoulders - landmarks_uv[body[2:]].mean(0)))
+            y0 = min(y0, float(shoulders[1]) - HEAD_TOP_ABOVE_SHOULDERS * torso)
     return x0, y0, x1, y1
 
 
@@ -242,6 +265,8 @@ def render_overlay(res: BodyStageResult, body_outline: np.ndarray) -> np.ndarray
                   for n in parts] + [f"layout {res.masks.layout}"]
     if res.left_right_corrected:
         legend.append("back view: left/right relabelled")
+    if res.tracked:
+        legend.append("person: tracked (no face found)")
     for i, line in enumerate(legend):
         cv2.putText(img, line, (6, 16 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     img = np.ascontiguousarray(img.astype(np.uint8))
@@ -301,6 +326,7 @@ def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
         "num_people": res.num_people, "people_landmark_boxes_processed_px": res.people_boxes,
         "person": config.person,
         "left_right_corrected": res.left_right_corrected,
+        "person_found_by": "tracked" if res.tracked else "mediapipe",
         "unseen_keypoints": res.fit.unseen_keypoints,
         "garment_layout": res.masks.layout, "garment_mask_source": res.masks.source,
         "unseen_garments": list(res.masks.unseen),

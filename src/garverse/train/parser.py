@@ -67,6 +67,14 @@ class ParserAugment:
         blur_prob: Gaussian blur of sigma in ``blur_sigma`` (focus, motion, small photos).
         noise_std: up to this Gaussian pixel noise (in 0..255 units).
         jpeg_prob: re-encode as JPEG of quality in ``jpeg_quality``.
+        cut_head_prob: the photo cut off above a line ``cut_head_at`` (fractions of the labelled
+            person's height from its top: across the neck and shoulders), as users' photos cropped
+            at the shoulders are; half of these keep the whole person's frame (the rows above the
+            line are then padding, as when ``garverse body`` makes room for the cut-off head,
+            ``recon.body_stage.person_box``), half are framed on what is left.
+        hide_face_prob: a flat grey box (a phone, a hand) over the head, rows ``hide_face_at`` of the
+            person's height, as wide as the head's labelled pixels there; its pixels are ignored by
+            the loss.
     """
 
     enabled: bool = True
@@ -84,6 +92,46 @@ class ParserAugment:
     noise_std: float = 6.0
     jpeg_prob: float = 0.3
     jpeg_quality: tuple[int, int] = (25, 85)
+    cut_head_prob: float = 0.0
+    cut_head_at: tuple[float, float] = (0.10, 0.22)
+    hide_face_prob: float = 0.0
+    hide_face_at: tuple[float, float] = (0.02, 0.13)
+
+
+#: Augmentation of the shipped run from session 10 on: the default plus people cut off at the
+#: shoulders and faces hidden (issue 11: users' photos; detection finds such people since
+#: ``vision.roi_pose``).
+CUT_AND_HIDDEN = ParserAugment(cut_head_prob=0.2, hide_face_prob=0.1)
+
+
+def cut_or_hide(rgb: np.ndarray, labels: np.ndarray, box: Sequence[float], aug: ParserAugment,
+                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float, float]]:
+    """The photo (and labels) with the head cut off or hidden (``aug.cut_head_prob`` /
+    ``aug.hide_face_prob``) and the person box to frame: the labelled ``box`` or, for half the cut
+    photos, the labelled box of what is left. Always draws the same number of random values."""
+    u_cut, u_at, u_frame, u_hide, u_hat = rng.random(5)
+    x0, y0, x1, y1 = box
+    height = y1 - y0
+    if u_cut < aug.cut_head_prob:
+        lo, hi = aug.cut_head_at
+        row = int(round(y0 + (lo + (hi - lo) * u_at) * height))
+        rgb, labels = rgb.copy(), labels.copy()
+        rgb[:max(row, 0)] = PAD_RGB
+        labels[:max(row, 0)] = 0
+        if u_frame < 0.5:
+            box = labelled_box(labels)
+        return rgb, labels, tuple(map(float, box))
+    if u_hide < aug.hide_face_prob:
+        lo, hi = aug.hide_face_at
+        r0 = int(round(y0 + lo * height))
+        r1 = int(round(y0 + (lo + (hi - lo) * (0.5 + 0.5 * u_hat)) * height))
+        head = labels[max(r0, 0):max(r1, 0)] != 0
+        cols = np.nonzero(head.any(0))[0]
+        if len(cols):
+            rgb, labels = rgb.copy(), labels.copy()
+            rgb[max(r0, 0):max(r1, 0), cols.min():cols.max() + 1] = 60
+            labels[max(r0, 0):max(r1, 0), cols.min():cols.max() + 1] = IGNORE_LABEL
+    return rgb, labels, tuple(map(float, box))
 
 
 @dataclass(frozen=True)
@@ -251,10 +299,15 @@ class ParserDataset(torch.utils.data.Dataset):
         out_hw = (self.model.input_height, self.model.input_width)
         frame = person_frame(self.boxes[i], out_hw[0] / out_hw[1])
         aug = self.augment
-        rgb = self.images[i]
+        rgb, labels = self.images[i], self.labels[i]
         rot, mirror = 0.0, False
         if aug.enabled:
             rng = np.random.default_rng([self.seed, self.epoch, i])
+            if aug.cut_head_prob > 0 or aug.hide_face_prob > 0:
+                # its own stream, so the other draws stay those of runs without it
+                rgb, labels, box = cut_or_hide(rgb, labels, self.boxes[i], aug,
+                                               np.random.default_rng([self.seed, self.epoch, i, 1]))
+                frame = person_frame(box, out_hw[0] / out_hw[1])
             x0, y0, x1, y1 = frame
             s = rng.uniform(*aug.frame_scale)
             cx = (x0 + x1) / 2 + rng.uniform(-1, 1) * aug.frame_shift * (x1 - x0)
@@ -263,7 +316,7 @@ class ParserDataset(torch.utils.data.Dataset):
             frame = (cx - hw, cy - hh, cx + hw, cy + hh)
             rot = rng.uniform(-aug.rotation_deg, aug.rotation_deg)
             mirror = bool(rng.random() < aug.mirror_prob)
-            img, lab = frame_sample(rgb, self.labels[i], frame, out_hw, rot, mirror)
+            img, lab = frame_sample(rgb, labels, frame, out_hw, rot, mirror)
             img = _photometric(img, aug, rng)
         else:
             img, lab = frame_sample(rgb, self.labels[i], frame, out_hw)

@@ -12,7 +12,13 @@ downloaded):
 
 Each proposal (plus the whole frame) is cropped and given to MediaPipe pose; results describing the
 same person are merged; on wide (or tall) frames, square windows the detectors did not explain are
-tried as well. People are listed largest first (mask area).
+tried as well. MediaPipe's own person detector is anchored on the face, so a person whose face is
+hidden or whose head is cut off by the frame is not found that way: for a proposal MediaPipe finds
+nobody in, and for the whole frame (and the frame extended above its top edge, where a cut-off head
+would be) when nobody is found at all, the pose landmark network is tracked from that region
+instead (``vision.roi_pose``). A reading that lies mostly inside a larger person (MediaPipe run on a
+crop of someone's handbag or arm) is part of that person and dropped. People are listed largest
+first (mask area).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import numpy as np
 
 from garverse.core.visibility import LANDMARK_SEEN
 from garverse.geometry.iou import box_iou
+from garverse.core.visibility import MASK_THRESHOLD
 from garverse.vision.person import PersonObservation, correct_back_view, run_pose, run_pose_transformed
 
 logger = logging.getLogger(__name__)
@@ -45,6 +52,16 @@ class NoPersonError(ValueError):
 
 #: HOG people-detector SVM scores below this are dropped (not a landmark visibility).
 HOG_MIN_SCORE = 0.3
+#: A smaller reading is part of a larger person when this fraction of its mask lies in the larger
+#: one's mask, or its landmark box lies (by area) this much inside the larger one's landmark box.
+#: Measured on CCP (single-person street photos, 390 scanned): the readings MediaPipe made of a
+#: crop of the main person's handbag or arm had 0.43-0.94 of their mask, or their whole box,
+#: inside that person; the passers-by found beside them had 0.0 of either.
+PART_OF_MASK = 0.3
+PART_OF_BOX = 0.9
+#: Head-room above the frame for a person cut at the shoulders: the first region of the pose
+#: tracking from the whole frame is also tried grown upwards by this fraction of the frame height.
+CUT_HEAD_ROOM = 0.25
 
 
 @dataclass(frozen=True)
@@ -128,6 +145,25 @@ def _fallback_pose(rgb: np.ndarray) -> PersonObservation | None:
     return None
 
 
+def _tracked(rgb: np.ndarray, box) -> PersonObservation | None:
+    """The pose landmark network tracked from the region around ``box`` (vision.roi_pose), or None."""
+    from garverse.vision.roi_pose import roi_from_box, track_pose
+
+    r = track_pose(rgb, roi_from_box(box))
+    return None if r is None else r[0]
+
+
+def part_of(small: PersonObservation, large: PersonObservation) -> bool:
+    """Whether the reading ``small`` is a piece of the person ``large`` (see PART_OF_MASK)."""
+    a, b = small.mask >= MASK_THRESHOLD, large.mask >= MASK_THRESHOLD
+    if a.sum() > 0 and (a & b).sum() / a.sum() >= PART_OF_MASK:
+        return True
+    x0, y0, x1, y1 = small.landmark_box
+    X0, Y0, X1, Y1 = large.landmark_box
+    inter = max(0.0, min(x1, X1) - max(x0, X0)) * max(0.0, min(y1, Y1) - max(y0, Y0))
+    return inter >= PART_OF_BOX * max((x1 - x0) * (y1 - y0), 1e-9)
+
+
 def find_people(rgb: np.ndarray) -> tuple[list[PersonObservation], list[Proposal]]:
     """All people found, largest first, and the box proposals that were tried.
 
@@ -136,12 +172,12 @@ def find_people(rgb: np.ndarray) -> tuple[list[PersonObservation], list[Proposal
     proposals = hog_proposals(rgb) + face_proposals(rgb)
     found: list[PersonObservation] = []
 
-    def add(obs: PersonObservation | None) -> None:
+    def add(obs: PersonObservation | None, replace: bool = True) -> None:
         if obs is None or (obs.visibility >= LANDMARK_SEEN).sum() < 6:
             return
         for i, other in enumerate(found):
             if box_iou(obs.landmark_box, other.landmark_box) > SAME_PERSON_IOU:
-                if obs.visibility.sum() > other.visibility.sum():  # keep the better-seen copy
+                if replace and obs.visibility.sum() > other.visibility.sum():  # keep the better-seen copy
                     found[i] = obs
                 return
         found.append(obs)
@@ -152,7 +188,8 @@ def find_people(rgb: np.ndarray) -> tuple[list[PersonObservation], list[Proposal
         cx, cy = (prop.box[0] + prop.box[2]) / 2, (prop.box[1] + prop.box[3]) / 2
         if any(b[0] <= cx <= b[2] and b[1] <= cy <= b[3] for b in (o.landmark_box for o in found)):
             continue
-        add(run_pose(rgb, grow_box(prop.box, rgb.shape, 0.25)))
+        obs = run_pose(rgb, grow_box(prop.box, rgb.shape, 0.25))
+        add(obs if obs is not None else _tracked(rgb, prop.box), replace=obs is not None)
     # Last resort for wide frames the detectors missed (small faces, non-pedestrian poses): square
     # windows of the image height at half-height strides, skipping those centred on someone found.
     h, w = rgb.shape[:2]
@@ -165,11 +202,20 @@ def find_people(rgb: np.ndarray) -> tuple[list[PersonObservation], list[Proposal
             if any(b[0] <= cx <= b[2] and b[1] <= cy <= b[3] for b in (o.landmark_box for o in found)):
                 continue
             add(run_pose(rgb, box))
+    # A hidden face or a head cut off by the frame: track from the whole frame, also when only a
+    # piece of the person (a leg, a bag) was read from a proposal; a reading of someone already
+    # found is a copy and changes nothing.
+    for box in ((0, 0, w, h), (0, -CUT_HEAD_ROOM * h, w, h)):
+        obs = _tracked(rgb, box)
+        add(obs, replace=False)
+        if obs is not None:
+            break
     if not found:
         add(_fallback_pose(rgb))
     if not found:
         raise NoPersonError("no person found in the photo")
     found = [correct_back_view(rgb, o) for o in found]
     found.sort(key=lambda o: -o.area_px)
+    found = [o for k, o in enumerate(found) if not any(part_of(o, big) for big in found[:k])]
     logger.info("found %d person(s) from %d proposals", len(found), len(proposals))
     return found, proposals

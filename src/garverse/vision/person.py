@@ -72,6 +72,9 @@ class PersonObservation:
     left_right_corrected: bool = False
     """True when :func:`correct_back_view` relabelled left and right (a back view MediaPipe took
     for a front view)."""
+    tracked: bool = False
+    """True when the person was found by tracking the landmark network from a region
+    (``vision.roi_pose``) because MediaPipe's face-anchored detector found nobody there."""
 
     @property
     def landmark_box(self) -> tuple[float, float, float, float]:
@@ -142,6 +145,8 @@ def run_pose(rgb: np.ndarray, box: tuple[int, int, int, int] | None = None) -> P
 MIRROR: tuple[int, ...] = tuple(MP[mirror_label(n)] for n in LANDMARK_NAMES)
 #: A face in the head crop at least this confident (BlazeFace short range) means a front view.
 FACE_SCORE = 0.5
+#: A head square less inside the image than this is cut by the frame (correct_back_view).
+HEAD_INSIDE_MIN = 0.75
 #: MediaPipe's nose this much closer to the camera than the mean of its ears means "facing it".
 NOSE_IN_FRONT_M = 0.03
 
@@ -161,23 +166,36 @@ def mirrored(obs: PersonObservation) -> PersonObservation:
     d = obs.directions_camera[m].copy()
     d[:, 2] *= -1.0
     return PersonObservation(obs.landmarks_uv[m].copy(), obs.visibility[m].copy(), d, obs.mask, obs.box,
-                             not obs.left_right_corrected)
+                             not obs.left_right_corrected, obs.tracked)
 
 
-def head_face_score(rgb: np.ndarray, obs: PersonObservation) -> float:
-    """Best BlazeFace (short range) score in a square crop around the head landmarks (0 if none).
-
-    The crop is centred on the mean of the nose, eyes and ears, half-side the larger of 1.5 ear
-    distances, half the shoulder distance and 16 px."""
+def head_square(obs: PersonObservation) -> tuple[float, float, float, float]:
+    """The square (x0, y0, x1, y1) around the head landmarks, not clipped to the image: centred on
+    the mean of the nose, eyes and ears, half-side the larger of 1.5 ear distances, half the
+    shoulder distance and 16 px."""
     uv = obs.landmarks_uv
     head = uv[[MP[n] for n in ("nose", "left_eye", "right_eye", "left_ear", "right_ear")]]
     c = head.mean(0)
     ears = np.linalg.norm(uv[MP["left_ear"]] - uv[MP["right_ear"]])
     shoulders = np.linalg.norm(uv[MP["left_shoulder"]] - uv[MP["right_shoulder"]])
     half = max(1.5 * ears, 0.5 * shoulders, 16.0)
+    return (float(c[0] - half), float(c[1] - half), float(c[0] + half), float(c[1] + half))
+
+
+def head_inside_fraction(obs: PersonObservation, shape) -> float:
+    """The fraction of :func:`head_square` inside an image of ``shape``."""
+    h, w = shape[:2]
+    x0, y0, x1, y1 = head_square(obs)
+    inside = max(0.0, min(w, x1) - max(0.0, x0)) * max(0.0, min(h, y1) - max(0.0, y0))
+    return inside / max((x1 - x0) * (y1 - y0), 1e-9)
+
+
+def head_face_score(rgb: np.ndarray, obs: PersonObservation) -> float:
+    """Best BlazeFace (short range) score in :func:`head_square` clipped to the image (0 if none)."""
     h, w = rgb.shape[:2]
-    x0, y0 = int(max(0, c[0] - half)), int(max(0, c[1] - half))
-    x1, y1 = int(min(w, c[0] + half)), int(min(h, c[1] + half))
+    sx0, sy0, sx1, sy1 = head_square(obs)
+    x0, y0 = int(max(0, sx0)), int(max(0, sy0))
+    x1, y1 = int(min(w, sx1)), int(min(h, sy1))
     if x1 - x0 < 8 or y1 - y0 < 8:
         return 0.0
     with _lock:
@@ -197,10 +215,19 @@ def correct_back_view(rgb: np.ndarray, obs: PersonObservation) -> PersonObservat
     side views mostly had no face but the nose within -2.4..+14 cm of the ears' depth; the back
     views MediaPipe swapped had no face and the nose 3.4-11 cm in front. Side views (MediaPipe's
     shoulder line deeper than wide) are left alone, as is a head that is not seen (nose or both
-    ears below visibility 0.5).
+    ears below visibility 0.5) or is cut by the frame (less than HEAD_INSIDE_MIN of its square
+    inside the image: no face can be found there, whichever way the person faces).
+
+    A person found by tracking (``obs.tracked``) is left alone too: they were tracked because no
+    face anchored MediaPipe's detector (a face hidden by a hand or a phone, a head cut off), so a
+    missing face is no evidence of a back view there.
     """
     v = obs.visibility
+    if obs.tracked:
+        return obs
     if v[MP["nose"]] < VISIBILITY_SEEN or max(v[MP["left_ear"]], v[MP["right_ear"]]) < VISIBILITY_SEEN:
+        return obs
+    if head_inside_fraction(obs, rgb.shape) < HEAD_INSIDE_MIN:
         return obs
     d = obs.directions_camera
     nose_in_front = d[MP["nose"], 2] < 0.5 * (d[MP["left_ear"], 2] + d[MP["right_ear"], 2]) - NOSE_IN_FRONT_M
