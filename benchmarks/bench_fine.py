@@ -196,11 +196,12 @@ def targets(med: dict[str, dict]) -> dict:
 
 
 def format_table(category: str, med: dict[str, dict]) -> str:
-    """One category's medians as a fixed-width text table, rows in :data:`VARIANTS` order."""
+    """One category's medians as a fixed-width text table, rows in ``med``'s order (:data:`VARIANTS`'
+    order, then any other variant, e.g. ``fine_smooth<X>``)."""
     head = ["variant", "n"] + [h for h, _, _ in COLUMNS]
     lines = [[v, f"{m['n']}" + (f"-{m['n_failed']}" if m.get("n_failed") else "")]
              + ["-" if not np.isfinite(m.get(k, float("nan"))) else f.format(m[k]) for _, k, f in COLUMNS]
-             for v, m in ((v, med[v]) for v in VARIANTS if v in med)]
+             for v, m in med.items()]
     width = [max(len(r[j]) for r in [head] + lines) for j in range(len(head))]
     fmt = lambda r: "  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, width)))
     return "\n".join([f"== {category} (medians; n-k: k items failed)", fmt(head)] + [fmt(r) for r in lines])
@@ -233,6 +234,15 @@ def main() -> None:
                     help="surface samples a side for Chamfer, NC, F (default geometry.metrics.NUM_SURFACE_SAMPLES)")
     ap.add_argument("--categories", nargs="+", default=None, help="only these categories")
     ap.add_argument("--limit", type=int, default=None, help="the first N test items per category")
+    ap.add_argument("--skip", type=int, default=0,
+                    help="leave out the first N test items per category (then --limit): choose settings on "
+                         "other items than those reported")
+    ap.add_argument("--curve-smooth-mm", type=float, nargs="+", default=(),
+                    help="extra rows fine_smooth<X>: the fine level with the boundary curves' offsets smoothed "
+                         "over X mm of arc (models.boundary.BoundaryCurveConfig.smooth_sigma_m)")
+    ap.add_argument("--curve-fill", type=float, default=0.0,
+                    help="with --curve-smooth-mm: also rows fine_smooth<X>_fill, every section given a curve point "
+                         "(BoundaryCurveConfig.fill_prior_weight = this)")
     args = ap.parse_args()
     main_models = (args.normal_model, args.implicit_model, args.boundary_model)
     ablations = (args.implicit_no_prior_model, args.implicit_no_normals_model, args.boundary_2d_model)
@@ -276,6 +286,13 @@ def main() -> None:
             return load_fine_models(FineConfig(**{**given, **paths}), register_to_curves)
 
         runs["fine"] = (models(), base)
+        for mm in args.curve_smooth_mm:
+            runs[f"fine_smooth{mm:g}"] = (runs["fine"][0], dataclasses.replace(
+                base, curves=dataclasses.replace(base.curves, smooth_sigma_m=mm / 1000.0, fill_prior_weight=0.0)))
+            if args.curve_fill > 0:
+                runs[f"fine_smooth{mm:g}_fill"] = (runs["fine"][0], dataclasses.replace(
+                    base, curves=dataclasses.replace(base.curves, smooth_sigma_m=mm / 1000.0,
+                                                     fill_prior_weight=args.curve_fill)))
         if args.implicit_no_prior_model:
             runs["no_coarse_prior"] = (models(implicit_model=args.implicit_no_prior_model),
                                        dataclasses.replace(base, band_m=math.inf)
@@ -300,7 +317,8 @@ def main() -> None:
         results: dict[str, list[dict]] = {}
         failed: dict[str, int] = {}
         num_b = len(boundary_slots(cat))
-        for i in index.split[cat].test[:args.limit]:
+        stop = None if args.limit is None else args.skip + args.limit
+        for i in index.split[cat].test[args.skip:stop]:
             item_dir = index.item_dir("fine", cat, i)
             item = index.read_item("fine", cat, i)
             t = time.perf_counter()
@@ -380,7 +398,7 @@ def main() -> None:
                             {**_score(dense.mesh, gt, gt_loops, view, None, args.samples),
                              **_queries(dense.num_queries, dense.grid_shape), "t_surface_s": t_dense})
         med = {}
-        for variant in VARIANTS:
+        for variant in VARIANTS + tuple(v for v in results if v not in VARIANTS):
             rows = results.get(variant, [])
             if rows or failed.get(variant):
                 med[variant] = {"n": len(rows), "n_failed": failed.get(variant, 0), **_medians(rows)}

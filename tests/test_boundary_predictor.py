@@ -215,6 +215,47 @@ def test_boundary_curves_recover_a_known_loop_from_its_cylinder():
     assert all(c.coverage == 0 and len(c.points) == 0 for c in empty.values())
 
 
+def test_offset_smoothing_by_hand_and_on_a_noisy_cylinder():
+    from garverse.models.boundary import smooth_offsets
+
+    arc = np.arange(8) * 0.01
+    const = np.tile([0.0, 0.002, -0.001], (8, 1))
+    np.testing.assert_allclose(smooth_offsets(const, arc, 0.08, 0.02), const)  # a constant stays
+    zig = np.zeros((8, 3))
+    zig[:, 0] = [1, -1] * 4
+    np.testing.assert_array_equal(smooth_offsets(zig, arc, 0.08, 0.0), zig)
+    # two neighbours at 1 cm, sigma 1 cm: weights 1, e^-0.5 (twice), e^-2 (twice), e^-4.5 (twice), e^-8
+    w = np.exp(-0.5 * np.array([0, 1, 1, 4, 4, 9, 9, 16]))
+    signs = np.array([1, -1, -1, 1, 1, -1, -1, 1])  # loop of 8: the far point at 4 cm is the opposite
+    expected = (w * signs).sum() / w.sum()
+    np.testing.assert_allclose(smooth_offsets(zig, arc, 0.08, 0.01)[0, 0], expected)
+    # periodic: the first and last points are neighbours, so an offset at the seam spreads to both sides
+    bump = np.zeros((8, 3))
+    bump[0, 2] = 1.0
+    out = smooth_offsets(bump, arc, 0.08, 0.01)
+    assert out[1, 2] == pytest.approx(out[7, 2]) and out[1, 2] > out[2, 2] > 0
+    with pytest.raises(ValueError):
+        BoundaryCurveConfig(smooth_sigma_m=-0.01)
+    # a cylinder with a ragged occupancy (points dropped at random): the smoothed curve is closer
+    # to the true loop and less jagged than the raw one
+    rng = np.random.default_rng(0)
+    truth = circle(0.2, 96)
+    coarse = {"hem": circle(0.215, centre=(0.01, -0.015, 0.02))}
+
+    def ragged(points):
+        keep = rng.random(len(points)) < 0.35
+        return (cylinder_occupancy(points, truth, 0.015) & keep)[:, None].astype(np.float64)
+
+    def jag(p):
+        return np.linalg.norm(p - 0.5 * (np.roll(p, 1, 0) + np.roll(p, -1, 0)), axis=1).mean()
+
+    raw = boundary_curves(ragged, coarse, BoundaryCurveConfig(band_radius_m=0.065))["hem"]
+    rng = np.random.default_rng(0)
+    smooth = boundary_curves(ragged, coarse, BoundaryCurveConfig(band_radius_m=0.065, smooth_sigma_m=0.02))["hem"]
+    assert jag(smooth.points) < 0.5 * jag(raw.points)
+    assert polyline_closest(smooth.points, truth)[0].mean() < polyline_closest(raw.points, truth)[0].mean()
+
+
 # --- data, training -----------------------------------------------------------------------------
 
 
@@ -324,3 +365,18 @@ def test_cli_trains_the_2d_only_variant_and_refuses_bad_input(mini_synth_run, tm
                    "--preset", "smoke", "--no-progress"])
     assert rc == 2 and "no such synthesis directory" in capsys.readouterr().err
     assert not (tmp_path / "o2").exists()
+
+
+def test_gap_filling_follows_the_points_then_the_coarse_loop():
+    from garverse.models.boundary import smooth_offsets
+
+    arc = np.arange(40) * 0.01  # a loop of 40 cm, sections every cm
+    have = arc < 0.1  # points only on the first 10 cm, all offset by 1 cm in z
+    offsets = np.tile([0.0, 0.0, 0.01], (have.sum(), 1))
+    out = smooth_offsets(offsets, arc[have], 0.4, 0.02, at=arc, prior_weight=0.5)
+    assert out.shape == (40, 3)
+    assert np.all(out[2:8, 2] > 0.0085) and np.all(out[2:8, 2] <= 0.01)  # among the points: theirs, a little shrunk
+    assert np.all(np.abs(out[20:30, 2]) < 1e-4)  # 10 cm from any point: the coarse loop
+    assert out[10, 2] > out[12, 2] > out[14, 2]  # a smooth passage
+    with pytest.raises(ValueError):
+        BoundaryCurveConfig(fill_prior_weight=0.5)  # needs smoothing

@@ -38,6 +38,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="also train on the render views of this synthesis's train split (garverse synth --out)")
     g.add_argument("--init", default=None, help="start from this parser checkpoint's weights (fine-tuning)")
     g.add_argument("--lr", type=float, default=None, help="Adam base learning rate (overrides the preset)")
+    g.add_argument("--cut-head-augment", action="store_true",
+                   help="also train on photos cut off at the shoulders and with the face hidden "
+                        "(garverse.train.parser.CUT_AND_HIDDEN)")
     _add_model(models, "normals", "the garment normal estimator: image crop -> front and back garment normal maps",
                "the garment normal estimator on the train split of a synthesis's render views and validate it on "
                "the test split", "normal_estimator.safetensors",
@@ -89,6 +92,8 @@ def _command(args: argparse.Namespace) -> str:
                         ("--init", getattr(args, "init", None)), ("--lr", getattr(args, "lr", None))):
         if value is not None:
             words += [flag, str(value)]
+    if getattr(args, "cut_head_augment", False):
+        words.append("--cut-head-augment")
     return shlex.join(words + (["--resume"] if args.resume else []))
 
 
@@ -132,9 +137,16 @@ def _with_overrides(train_config, args: argparse.Namespace):
 
 
 def run_parser(args: argparse.Namespace) -> int:
-    from garverse.train.parser import PARSER_PRESETS, train_parser
+    import dataclasses
 
-    return _run(args, PARSER_PRESETS, train_parser, synthetic=args.synthetic, init=args.init)
+    from garverse.train.parser import CUT_AND_HIDDEN, PARSER_PRESETS, train_parser
+
+    presets = PARSER_PRESETS
+    if args.cut_head_augment:
+        presets = {k: dataclasses.replace(v, augment=dataclasses.replace(
+            v.augment, cut_head_prob=CUT_AND_HIDDEN.cut_head_prob, hide_face_prob=CUT_AND_HIDDEN.hide_face_prob))
+            for k, v in PARSER_PRESETS.items()}
+    return _run(args, presets, train_parser, synthetic=args.synthetic, init=args.init)
 
 
 def run_normals(args: argparse.Namespace) -> int:

@@ -538,6 +538,44 @@ class BoundaryCurveConfig:
     """A disc's point counts only when its nearest coarse-loop section lies within this arc length of
     the disc's own (a disc of a small loop reaching across the opening to the far side sees that
     side's cylinder, which belongs to the far sections)."""
+    smooth_sigma_m: float = 0.0
+    """Gaussian smoothing (standard deviation, arc length) of each curve point's offset from its
+    coarse-loop section, over the sections with points (0: none). The centroids are noisy at the
+    scale of a few sections (a disc's occupied points change with the grid), and a noisy target
+    curve gives a ragged registered hem; smoothing the offsets, not the points, keeps the coarse
+    loop's own shape (corners of a neckline, a slit)."""
+
+    fill_prior_weight: float = 0.0
+    """With smoothing: > 0 gives a curve point at *every* section, its offset the smoothed one
+    shrunk towards 0 (the coarse loop) as if a point of offset 0 and this Gaussian weight sat at
+    each section: sections far (> 2 sigma) from any predicted point follow the coarse loop, those
+    among predicted points follow them, with a smooth passage between (0: sections without a
+    predicted point get no curve point)."""
+
+    def __post_init__(self) -> None:
+        if self.smooth_sigma_m < 0:
+            raise ValueError(f"smooth_sigma_m must be >= 0, got {self.smooth_sigma_m}")
+        if self.fill_prior_weight < 0 or (self.fill_prior_weight > 0 and self.smooth_sigma_m == 0):
+            raise ValueError("fill_prior_weight must be >= 0, and > 0 only with smooth_sigma_m > 0")
+
+
+def smooth_offsets(offsets: np.ndarray, arc: np.ndarray, length: float, sigma: float,
+                   at: np.ndarray | None = None, prior_weight: float = 0.0) -> np.ndarray:
+    """(K, 3) ``offsets`` at arc lengths ``arc`` (K,) along a closed loop of ``length``, smoothed:
+    at each arc length of ``at`` (default ``arc``), the Gaussian-weighted mean (standard deviation
+    ``sigma``, periodic arc distance) of all of them, with ``prior_weight`` more weight on an
+    offset 0 (Nadaraya-Watson regression towards 0). ``sigma`` 0 returns them unchanged. A sum over
+    all pairs: K is a loop's sections (at most a few hundred)."""
+    offsets = np.asarray(offsets, dtype=np.float64)
+    if sigma <= 0:
+        return offsets.copy()
+    at = arc if at is None else np.asarray(at, dtype=np.float64)
+    if len(offsets) == 0:
+        return np.zeros((len(at), 3))
+    d = np.abs(at[:, None] - arc[None, :])
+    d = np.minimum(d, length - d)
+    w = np.exp(-0.5 * (d / sigma) ** 2)
+    return (w @ offsets) / (w.sum(1, keepdims=True) + prior_weight)
 
 
 @dataclass(frozen=True, eq=False)
@@ -620,7 +658,15 @@ def boundary_curves(occupancy: Callable[[np.ndarray], np.ndarray], coarse_loops:
         counts = np.bincount(kk, minlength=len(centres))
         sums = np.stack([np.bincount(kk, pts[keep, d], minlength=len(centres)) for d in range(3)], 1)
         has = counts > 0
-        out[name] = BoundaryCurve(name, sums[has] / counts[has, None], s[has], pts[keep], float(has.mean()))
+        points = sums[has] / counts[has, None]
+        arc = s[has]
+        if config.fill_prior_weight > 0 and has.any():
+            points = centres + smooth_offsets(points - centres[has], s[has], length, config.smooth_sigma_m,
+                                              at=s, prior_weight=config.fill_prior_weight)
+            arc = s
+        elif config.smooth_sigma_m > 0:
+            points = centres[has] + smooth_offsets(points - centres[has], s[has], length, config.smooth_sigma_m)
+        out[name] = BoundaryCurve(name, points, arc, pts[keep], float(has.mean()))
     return out
 
 
