@@ -69,6 +69,7 @@ def main() -> None:
                     help="remove each photo's rows above a line a quarter of the way from the shoulders to the "
                          "mouth (of the intact photo's reading), in the photo and its labels: people cut off "
                          "at the shoulders")
+    ap.add_argument("--no-grabcut", action="store_true", help="the parser only (faster)")
     ap.add_argument("--no-head-room", action="store_true",
                     help="frame the parser on the person's box only (no room made for a head cut off by the frame)")
     args = ap.parse_args()
@@ -97,7 +98,7 @@ def main() -> None:
     ids = json.loads((CCP / "split.json").read_text())[args.split][:args.limit]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    methods = ("parser", "grabcut")
+    methods = ("parser",) if args.no_grabcut else ("parser", "grabcut")
     per_cat = {m: {c: [] for c in CATS} for m in methods}
     union = {m: [] for m in methods}
     pairs = {m: [] for m in methods}
@@ -136,10 +137,11 @@ def main() -> None:
             garment_rows += [{"photo": pid, "category": g.category, "confidence": round(g.confidence, 3),
                               "area_fraction": g.evidence["area_fraction"], "labelled": g.category in gt_present}
                              for g in parsed.garments]
-            gm = garment_masks(rgb, pm, uv, vis)
-            pred["grabcut"] = {}
-            for g in guess_categories(gm, uv, vis):
-                pred["grabcut"][g.category] = getattr(gm, f"{g.region}_visible")
+            if not args.no_grabcut:
+                gm = garment_masks(rgb, pm, uv, vis)
+                pred["grabcut"] = {}
+                for g in guess_categories(gm, uv, vis):
+                    pred["grabcut"][g.category] = getattr(gm, f"{g.region}_visible")
             parser_img = labels_colour_image(parsed.labels)[:rgb.shape[0]]
         else:
             failures.append(pid)
@@ -168,7 +170,7 @@ def main() -> None:
         gt_cls = class_lut[lab]
         gt_img = lut[np.where(gt_cls == IGNORE_LABEL, len(PARSER_CLASSES), gt_cls)]
         gc_img = np.zeros_like(rgb)
-        for c, v in pred["grabcut"].items():
+        for c, v in pred.get("grabcut", {}).items():
             gc_img[v] = lut[PARSER_CLASSES.index(c)]
         sheet = np.concatenate([rgb, gt_img, parser_img, gc_img], 1)
         for k, name in enumerate(("photo", "labels", "parser", "grabcut")):
