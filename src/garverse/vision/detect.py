@@ -14,9 +14,10 @@ Each proposal (plus the whole frame) is cropped and given to MediaPipe pose; res
 same person are merged; on wide (or tall) frames, square windows the detectors did not explain are
 tried as well. MediaPipe's own person detector is anchored on the face, so a person whose face is
 hidden or whose head is cut off by the frame is not found that way: for a proposal MediaPipe finds
-nobody in, and for the whole frame (and the frame extended above its top edge, where a cut-off head
-would be) when nobody is found at all, the pose landmark network is tracked from that region
-instead (``vision.roi_pose``). A reading that lies mostly inside a larger person (MediaPipe run on a
+nobody in, and after the MediaPipe attempts for the whole frame (then, if that finds nobody, the
+frame extended above its top edge, where a cut-off head would be), the pose landmark network is
+tracked from that region instead (``vision.roi_pose``); a reading of someone already found changes
+nothing. A reading that lies mostly inside a larger person (MediaPipe run on a
 crop of someone's handbag or arm) is part of that person and dropped. People are listed largest
 first (mask area).
 """
@@ -28,9 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from garverse.core.visibility import LANDMARK_SEEN
+from garverse.core.visibility import LANDMARK_SEEN, MASK_THRESHOLD
 from garverse.geometry.iou import box_iou
-from garverse.core.visibility import MASK_THRESHOLD
 from garverse.vision.person import PersonObservation, correct_back_view, run_pose, run_pose_transformed
 
 logger = logging.getLogger(__name__)
