@@ -41,8 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import describe_machine  # noqa: E402
+from _machine import describe_machine
 
 
 def degrade(rgb: np.ndarray, uv: np.ndarray, kind: str) -> tuple[np.ndarray, int]:

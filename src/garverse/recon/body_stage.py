@@ -167,7 +167,7 @@ def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageCo
         labels = read_mask(garment_mask_path, image.original_size)
         masks = masks_from_labels(resize_mask(labels, image.size))
     elif config.garment_masks == "parser":
-        # the box (not only the landmarks'): it makes room for a head the frame cut off
+        # the landmarks' and the mask's box, with room for a head the frame cut off
         box = person_box(person_mask, obs.landmark_box, obs.landmarks_uv, obs.visibility)
         masks = parser_masks(image.rgb, person_mask, box, uv, vis, torso_m, legs_m,
                              config.parser_model)
@@ -209,10 +209,11 @@ def person_box(person_mask: np.ndarray, landmark_box, landmarks_uv: np.ndarray |
     return x0, y0, x1, y1
 
 
-def parser_masks(rgb: np.ndarray, person_mask: np.ndarray, landmark_box, keypoints_uv: np.ndarray,
+def parser_masks(rgb: np.ndarray, person_mask: np.ndarray, box, keypoints_uv: np.ndarray,
                  visibility: np.ndarray, torso_mask_body: np.ndarray, legs_mask_body: np.ndarray,
                  parser_model: str | None = None) -> GarmentMasks:
-    """The garment parser's masks of one person (``vision.parsed_masks``)."""
+    """The garment parser's masks of one person (``vision.parsed_masks``); ``box`` is the person's
+    box (:func:`person_box`) the parser is framed on."""
     from garverse.body.keypoints import K
     from garverse.core.visibility import LANDMARK_USABLE
     from garverse.vision.masks import lower_body_region
@@ -220,8 +221,7 @@ def parser_masks(rgb: np.ndarray, person_mask: np.ndarray, landmark_box, keypoin
     from garverse.vision.parser import load_parser
 
     lower_body, waist_row = lower_body_region(keypoints_uv, visibility, torso_mask_body, legs_mask_body)
-    parsed = parse_person(load_parser(parser_model), rgb, person_mask, person_box(person_mask, landmark_box),
-                          torso_mask_body, lower_body, waist_row)
+    parsed = parse_person(load_parser(parser_model), rgb, person_mask, box, torso_mask_body, lower_body, waist_row)
     hips_seen = min(visibility[K["left_hip"]], visibility[K["right_hip"]]) >= LANDMARK_USABLE
     return masks_from_parsed(parsed, () if hips_seen else ("lower",))
 

@@ -98,9 +98,9 @@ class ParserAugment:
     hide_face_at: tuple[float, float] = (0.02, 0.13)
 
 
-#: Augmentation of the shipped run from session 10 on: the default plus people cut off at the
-#: shoulders and faces hidden (issue 11: users' photos; detection finds such people since
-#: ``vision.roi_pose``).
+#: The default augmentation plus people cut off at the shoulders and faces hidden (issue 11: users'
+#: photos; detection finds such people since ``vision.roi_pose``): ``garverse train parser
+#: --cut-head-augment``. Not in the ship preset yet (docs/parser.md, "Photos cut at the shoulders").
 CUT_AND_HIDDEN = ParserAugment(cut_head_prob=0.2, hide_face_prob=0.1)
 
 
