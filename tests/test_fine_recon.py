@@ -253,6 +253,35 @@ def test_reconstruct_fine_level_on_a_real_photo(smoke_models, tmp_path, capsys):
 
 @pytest.mark.slow
 @requires_real("ryota.png")
+def test_garments_refined_in_parallel_equal_those_refined_one_after_the_other(smoke_models, tmp_path):
+    """``FineConfig.workers``: two garments refined by forked workers give the meshes, reports and
+    layering of the in-process run."""
+    import dataclasses
+
+    from garverse.io.mesh_io import read_mesh
+    from garverse.recon.reconstruct import ReconstructConfig, reconstruct_photo
+    from garverse.register.curve_targets import register_to_curves
+
+    reports, meshes = {}, {}
+    for workers in (1, 2):
+        cfg = ReconstructConfig(silhouette_fit=None, fine=dataclasses.replace(_fast_config(smoke_models),
+                                                                              workers=workers))
+        out = tmp_path / f"w{workers}"
+        reports[workers] = reconstruct_photo(real_photo("ryota.png"), out, cfg, categories=("top", "pant"),
+                                             registrar=register_to_curves)
+        meshes[workers] = {g["category"]: read_mesh(out / g["files"]["ply"]) for g in reports[workers]["garments"]}
+    assert [g["level"] for g in reports[2]["garments"]] == ["fine", "fine"]
+    assert "fine.garments_wall" in reports[2]["timings_s"]
+    for cat, mesh in meshes[1].items():
+        np.testing.assert_array_equal(meshes[2][cat].faces, mesh.faces)
+        np.testing.assert_allclose(meshes[2][cat].vertices, mesh.vertices, rtol=0, atol=1e-9)
+    for g1, g2 in zip(reports[1]["garments"], reports[2]["garments"]):
+        assert g1["fine"]["num_queries"] == g2["fine"]["num_queries"]
+        assert g1["fine"]["boundaries"] == g2["fine"]["boundaries"]
+
+
+@pytest.mark.slow
+@requires_real("ryota.png")
 def test_reconstruct_falls_back_to_the_coarse_level_without_a_model(smoke_models, tmp_path, capsys):
     out = tmp_path / "out"
     missing = tmp_path / "no_such_boundary_model.safetensors"

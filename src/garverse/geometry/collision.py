@@ -101,8 +101,11 @@ def push_out_of_body(
     f = np.ascontiguousarray(body_faces, dtype=np.int64)
     if len(out) == 0:
         return out
+    # a point's winding number changes only where the point moved, so later rounds test only the
+    # points the previous round moved (the same result as testing all: each query is independent)
+    is_in = inside_mask(out, v, f)
     for _ in range(max_rounds):
-        bad = inside_mask(out, v, f)
+        bad = is_in.copy()
         if clearance is not None:
             dist, closest, normal = _closest_on_body(out, v, f, bad)
             bad |= dist < clearance
@@ -118,6 +121,7 @@ def push_out_of_body(
         if len(idx) == 0:
             break
         out[idx] = closest + margin * normal
+        is_in[idx] = inside_mask(out[idx], v, f)
     return out
 
 
@@ -185,9 +189,11 @@ def push_faces_out_of_body(
     bf = np.ascontiguousarray(body_faces, dtype=np.int64)
     k = len(FACE_SAMPLE_BARYCENTRICS)
     start = out.copy()
+    samples = face_samples(out, f)
+    # as in push_out_of_body, a round re-tests only the samples of faces whose corners moved
+    sample_in = inside_mask(samples, v, bf)
     for _ in range(max_rounds):
-        samples = face_samples(out, f)
-        idx = np.flatnonzero(inside_mask(samples, v, bf))
+        idx = np.flatnonzero(sample_in)
         if len(idx) == 0:
             break
         dist, closest, normal = _closest_on_body(samples[idx], v, bf, np.ones(len(idx), dtype=bool))
@@ -204,6 +210,11 @@ def push_faces_out_of_body(
         if not ok.any():
             break
         out[vid[ok]] += step[ok]
+        moved = np.zeros(len(out), dtype=bool)
+        moved[vid[ok]] = True
+        redo = np.repeat(moved[f].any(axis=1), k)
+        samples = face_samples(out, f)
+        sample_in[redo] = inside_mask(samples[redo], v, bf)
     return out
 
 

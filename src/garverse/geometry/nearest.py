@@ -47,7 +47,7 @@ class MeshProximity:
         import open3d as o3d
 
         q = np.asarray(points, dtype=np.float64)
-        ans = self._scene.compute_closest_points(o3d.core.Tensor(q.astype(np.float32)), nthreads=1)
+        ans = self._scene.compute_closest_points(o3d.core.Tensor(q.astype(np.float32)), nthreads=0)
         c = ans["points"].numpy().astype(np.float64)
         fid = ans["primitive_ids"].numpy().astype(np.int64)
         return ClosestPoints(c, fid, np.linalg.norm(q - c, axis=1), self._face_normals[fid])

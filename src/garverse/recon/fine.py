@@ -43,6 +43,7 @@ import numpy as np
 from garverse.core.camera import PerspectiveCamera
 from garverse.core.garment import BoundaryLoop
 from garverse.core.mesh import TriMesh
+from garverse.core.parallel import map_forked
 from garverse.models.boundary import BoundaryCurveConfig, LoadedBoundaryPredictor
 from garverse.models.implicit import LoadedImplicitSurface
 from garverse.models.normals import LoadedNormalEstimator
@@ -120,10 +121,15 @@ class FineConfig:
     about half the time (9-12 s against 16-20 s a garment; docs/reconstruction.md)."""
     cloud_seed: int = 0
     """Seed of the coarse point cloud the boundary predictor's triplane reads."""
+    workers: int = 2
+    """Processes refining a person's garments at once (forked, ``core.parallel.map_forked``; 1: one
+    after the other in this process; the results are the same)."""
 
     def __post_init__(self) -> None:
         if not (self.band_m > 0 and self.voxel_m > 0):
             raise ValueError(f"band_m and voxel_m must be > 0 (got {self.band_m}, {self.voxel_m})")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.min_curve_points < 3:
             raise ValueError(f"min_curve_points must be >= 3 (a curve target), got {self.min_curve_points}")
 
@@ -431,17 +437,27 @@ def refine_person(rec, config: FineConfig, register: Registrar | None):
     res = rec.body
     body_faces = get_body().faces
     bone_t = torch.as_tensor(rec.bone_transforms, dtype=torch.float64)[None]
+    body_mesh = TriMesh(rec.body_vertices_posed, body_faces)
+
+    def refine(g) -> tuple[FineGarment | None, str | None]:
+        try:
+            return refine_garment(res.image.rgb, res.masks.for_category(g.guess.category, g.guess.region),
+                                  res.fit.camera, TriMesh(g.vertices_posed, g.faces), g.guess.category, models,
+                                  config, body_mesh), None
+        except ValueError as exc:
+            return None, str(exc)
+
+    # the garments are refined independently (each on its own core), then layered in order
+    t = time.perf_counter()
+    refined = map_forked(refine, rec.garments, config.workers)
+    timings["fine.garments_wall"] = time.perf_counter() - t
     garments, worn = [], []
-    for g in rec.garments:
+    for g, (fine, reason) in zip(rec.garments, refined):
         t = time.perf_counter()
         coarse = TriMesh(g.vertices_posed, g.faces)
-        try:
-            fine = refine_garment(res.image.rgb, res.masks.for_category(g.guess.category, g.guess.region),
-                                  res.fit.camera, coarse, g.guess.category, models, config,
-                                  TriMesh(rec.body_vertices_posed, body_faces))
-        except ValueError as exc:
-            log.warning("%s: fine level skipped: %s", g.guess.category, exc)
-            garments.append(dataclasses.replace(g, fine_skipped=str(exc)))
+        if fine is None:
+            log.warning("%s: fine level skipped: %s", g.guess.category, reason)
+            garments.append(dataclasses.replace(g, fine_skipped=reason))
             worn.append(coarse)
             continue
         posed = resolve_collisions(fine.mesh.vertices, rec.body_vertices_posed, body_faces, faces=g.faces)
@@ -451,7 +467,8 @@ def refine_person(rec, config: FineConfig, register: Registrar | None):
         garments.append(dataclasses.replace(g, vertices_posed=posed, vertices_rest=rest, level="fine",
                                             vertices_coarse=g.vertices_posed, fine=fine.record(), fine_skipped=None))
         worn.append(TriMesh(posed, g.faces))
-        timings[f"fine.{g.guess.category}"] = time.perf_counter() - t
+        # its own refinement (in whichever process ran it) and the layering here
+        timings[f"fine.{g.guess.category}"] = fine.timings_s["total"] + time.perf_counter() - t
     return dataclasses.replace(rec, garments=garments, timings_s=timings, fine_skipped=None)
 
 
