@@ -254,18 +254,15 @@ def test_reconstruct_fine_level_on_a_real_photo(smoke_models, tmp_path, capsys):
 @pytest.mark.slow
 @requires_real("ryota.png")
 def test_garments_refined_in_parallel_equal_those_refined_one_after_the_other(smoke_models, tmp_path):
-    """``FineConfig.workers``: two garments refined by forked workers give the meshes, reports and
-    layering of the in-process run."""
-    import dataclasses
-
+    """``ReconstructConfig.workers``: two garments estimated, fitted and refined by forked workers
+    give the meshes, reports and layering of the in-process run."""
     from garverse.io.mesh_io import read_mesh
     from garverse.recon.reconstruct import ReconstructConfig, reconstruct_photo
     from garverse.register.curve_targets import register_to_curves
 
     reports, meshes = {}, {}
     for workers in (1, 2):
-        cfg = ReconstructConfig(silhouette_fit=None, fine=dataclasses.replace(_fast_config(smoke_models),
-                                                                              workers=workers))
+        cfg = ReconstructConfig(fine=_fast_config(smoke_models), workers=workers)
         out = tmp_path / f"w{workers}"
         reports[workers] = reconstruct_photo(real_photo("ryota.png"), out, cfg, categories=("top", "pant"),
                                              registrar=register_to_curves)
@@ -278,6 +275,8 @@ def test_garments_refined_in_parallel_equal_those_refined_one_after_the_other(sm
     for g1, g2 in zip(reports[1]["garments"], reports[2]["garments"]):
         assert g1["fine"]["num_queries"] == g2["fine"]["num_queries"]
         assert g1["fine"]["boundaries"] == g2["fine"]["boundaries"]
+        assert g1["silhouette_fit"]["iterations"] == g2["silhouette_fit"]["iterations"]
+        assert g1["coefficients"] == pytest.approx(g2["coefficients"], abs=1e-9)
 
 
 @pytest.mark.slow

@@ -58,3 +58,16 @@ def test_a_call_inside_a_worker_runs_in_that_worker():
 
     for pid, inner_pids in map_forked(outer, [0, 1], workers=2):
         assert inner_pids == [pid, pid]
+
+
+@fork_only
+def test_preloaded_modules_are_imported_before_the_fork():
+    import sys
+
+    sys.modules.pop("colorsys", None)
+
+    def job(x):
+        return "colorsys" in sys.modules  # without importing it
+
+    assert map_forked(job, [0, 1], workers=2, preload=("colorsys",)) == [True, True]
+    assert "colorsys" in sys.modules

@@ -142,6 +142,8 @@ def test_reconstruct_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     assert not (out / "not_a_photo").exists()
     assert cli_main(["reconstruct", str(tmp_path / "missing.jpg"), "--out", str(out)]) == 2
     assert cli_main(["reconstruct", str(bad), "--out", str(out), "--category", "top", "top"]) == 2
+    assert cli_main(["reconstruct", str(bad), "--out", str(out), "--workers", "0"]) == 2
+    assert "--workers 0" in capsys.readouterr().err
 
 
 @requires_real("ryota.png")

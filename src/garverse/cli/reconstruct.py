@@ -49,6 +49,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--registration", choices=("full", "quick", "refine"), default=None,
                    help="fine level: registration schedule (default: FineConfig.registration; "
                         "register.curve_targets.RegistrationPreset)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes working on a person's garments at once (default: ReconstructConfig.workers, "
+                        "capped by the CPUs; 1: one after the other)")
     add_mask_arguments(p)
     p.set_defaults(run=run)
     return p
@@ -99,6 +102,10 @@ def run(args) -> int:
     if args.registration is not None:
         fine = dataclasses.replace(fine, registration=args.registration)
     base = dataclasses.replace(base, level=args.level, fine=fine)
+    if args.workers is not None:
+        if args.workers < 1:
+            raise ValueError(f"--workers {args.workers}: must be >= 1")
+        base = dataclasses.replace(base, workers=args.workers)
     out_root = Path(args.out)
     rows, failed = [], 0
     for photo in photos:

@@ -14,6 +14,7 @@ other in this process, with the same results.
 
 from __future__ import annotations
 
+import importlib
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
@@ -42,16 +43,20 @@ def usable_workers(requested: int, num_jobs: int) -> int:
     return max(1, min(requested, num_jobs, cpus))
 
 
-def map_forked(fn: Callable[[T], R], items: Sequence[T], workers: int) -> list[R]:
+def map_forked(fn: Callable[[T], R], items: Sequence[T], workers: int, preload: Sequence[str] = ()) -> list[R]:
     """``[fn(x) for x in items]``, in that order, computed by up to ``workers`` forked processes
     (:func:`usable_workers`; one: in this process). An exception raised by ``fn`` is raised here;
-    results must be picklable."""
+    results must be picklable. ``preload``: modules ``fn`` imports lazily, imported here before the
+    fork so that the workers inherit them (a fresh worker per call would import them each time:
+    open3d alone takes ~0.9 s)."""
     global _TASK
     n = usable_workers(workers, len(items))
     if n <= 1:
         return [fn(x) for x in items]
     if _TASK is not None:  # a worker's own job asking for more workers: run it here
         return [fn(x) for x in items]
+    for name in preload:
+        importlib.import_module(name)
     _TASK = (fn, items)
     try:
         with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("fork")) as ex:

@@ -121,15 +121,10 @@ class FineConfig:
     about half the time (9-12 s against 16-20 s a garment; docs/reconstruction.md)."""
     cloud_seed: int = 0
     """Seed of the coarse point cloud the boundary predictor's triplane reads."""
-    workers: int = 2
-    """Processes refining a person's garments at once (forked, ``core.parallel.map_forked``; 1: one
-    after the other in this process; the results are the same)."""
 
     def __post_init__(self) -> None:
         if not (self.band_m > 0 and self.voxel_m > 0):
             raise ValueError(f"band_m and voxel_m must be > 0 (got {self.band_m}, {self.voxel_m})")
-        if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.min_curve_points < 3:
             raise ValueError(f"min_curve_points must be >= 3 (a curve target), got {self.min_curve_points}")
 
@@ -409,8 +404,12 @@ def refine_garment(photo_rgb: np.ndarray, masks: tuple[np.ndarray, np.ndarray], 
 
 # --- a reconstructed person --------------------------------------------------------------------
 
+#: The lazy imports of :func:`refine_garment` (closest points, marching cubes), made before the
+#: garments' workers are forked so that they are made once per process, not once per photo.
+WORKER_IMPORTS = ("open3d", "skimage.measure")
 
-def refine_person(rec, config: FineConfig, register: Registrar | None):
+
+def refine_person(rec, config: FineConfig, register: Registrar | None, workers: int = 1):
     """The fine level of a ``recon.reconstruct.PersonReconstruction`` (its coarse garments): a new
     one whose garments are the fine ones where :func:`refine_garment` succeeded (``level`` "fine",
     ``vertices_coarse`` the coarse garment, ``fine`` the record), collisions with the body resolved
@@ -449,7 +448,7 @@ def refine_person(rec, config: FineConfig, register: Registrar | None):
 
     # the garments are refined independently (each on its own core), then layered in order
     t = time.perf_counter()
-    refined = map_forked(refine, rec.garments, config.workers)
+    refined = map_forked(refine, rec.garments, workers, preload=WORKER_IMPORTS)
     timings["fine.garments_wall"] = time.perf_counter() - t
     garments, worn = [], []
     for g, (fine, reason) in zip(rec.garments, refined):

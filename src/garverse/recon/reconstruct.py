@@ -41,6 +41,7 @@ import numpy as np
 
 from garverse.core.categories import category_spec, validate_category
 from garverse.core.mesh import TriMesh
+from garverse.core.parallel import map_forked
 from garverse.recon.body_stage import (BodyStageConfig, BodyStageResult, camera_in_original_pixels, process_photo,
                                        resize_mask)
 from garverse.recon.fine import FineConfig, Registrar
@@ -103,6 +104,11 @@ class ReconstructConfig:
     (else the coarse level, with the reason in report.json); ``"coarse"``: stop at the coarse level."""
     fine: FineConfig = field(default_factory=FineConfig)
     """The fine level's models and settings."""
+    workers: int = 2
+    """Processes working on a person's garments at once, at both levels (forked,
+    ``core.parallel.map_forked``; capped by the CPUs; 1: one after the other in this process; the
+    results are the same): each garment's coarse estimate, silhouette fit and fine level are
+    independent of the others until they are layered, in order, here."""
 
 
 @dataclass(frozen=True)
@@ -202,9 +208,10 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
     guesses = sorted(_guesses(res, categories), key=lambda g: LAYER_RANK[g.category])
     model_path = resolve_coarse_model(config.coarse_model)
     estimator = load_estimator(model_path) if model_path else None
-    garments: list[ReconstructedGarment] = []
-    posed_so_far: list[TriMesh] = []
-    for g in guesses:
+
+    def coarse_garment(g: GarmentGuess):
+        """Steps 1-3 of one garment, up to its own collisions with the body (independent of the
+        other garments; the layering over them follows)."""
         t = time.perf_counter()
         tmpl = get_template(g.category)
         faces = tmpl.mesh.faces
@@ -222,7 +229,7 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
             g_tpose = tmpl.mesh.vertices.copy()
         tr = transfer_skinning(g_tpose, faces, mean.vertices_rest, mean.skin_weights, config.skin_smoothing_iterations)
         posed = pose_garment(g_tpose, faces, ctx, bone_t, None, config.skin_smoothing_iterations, tr)
-        fit, skipped = None, "off" if config.silhouette_fit is None else None
+        fit, skipped, fit_s = None, "off" if config.silhouette_fit is None else None, None
         if config.silhouette_fit is not None:
             t_fit = time.perf_counter()
             try:
@@ -241,8 +248,18 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
                        "translation_m": [round(float(x), 5) for x in fitted.translation_m],
                        "scale": round(float(fitted.scale), 5), "iterations": fitted.num_iterations,
                        "seconds": round(fitted.seconds, 3)}
-            timings[f"fit.{g.category}"] = time.perf_counter() - t_fit
+            fit_s = time.perf_counter() - t_fit
         posed = resolve_collisions(posed, body_posed, body.faces, faces=faces)
+        return g_tpose, posed, faces, tr, coefficients, source, fit, skipped, fit_s, time.perf_counter() - t
+
+    # each garment on its own core (``config.workers`` forked workers), then layered in order
+    done = map_forked(coarse_garment, guesses, config.workers)
+    garments: list[ReconstructedGarment] = []
+    posed_so_far: list[TriMesh] = []
+    for g, (g_tpose, posed, faces, tr, coefficients, source, fit, skipped, fit_s, seconds) in zip(guesses, done):
+        t = time.perf_counter()
+        if fit_s is not None:
+            timings[f"fit.{g.category}"] = fit_s
         for inner in posed_so_far:  # worn over the garments put on before it
             posed = layer_over(posed, inner.vertices, inner.faces)
         w = torch.as_tensor(tr.skin_weights)
@@ -250,7 +267,7 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
         garments.append(ReconstructedGarment(g, g_tpose, posed, rest_v, faces, tr.skin_weights, coefficients, source,
                                              fit, skipped))
         posed_so_far.append(TriMesh(posed, faces))
-        timings[f"garment.{g.category}"] = time.perf_counter() - t
+        timings[f"garment.{g.category}"] = seconds + time.perf_counter() - t
     return PersonReconstruction(res, garments, state.vertices_rest[0].double().numpy(), body_posed,
                                 rest["rest_bone_poses"][0].double().numpy(), bone_t.double().numpy(), timings)
 
@@ -486,7 +503,7 @@ def reconstruct_photo(photo: str | os.PathLike, out_dir: str | os.PathLike,
     if config.level == "fine":
         from garverse.recon.fine import refine_person
 
-        rec = refine_person(rec, config.fine, registrar)
+        rec = refine_person(rec, config.fine, registrar, workers=config.workers)
     return write_person(rec, out_dir, config, photo, t0)
 
 
