@@ -198,7 +198,7 @@ def _sphere_occupancy(radius: float, width_m: float = 0.003):
 def test_band_occupancy_equals_its_per_voxel_oracle():
     fn = _sphere_occupancy(0.31)
     coarse = _sphere_with_hole(0.3)
-    for block in (1, 3, 4):
+    for block in (1, 3, 4, 8):
         fast = band_occupancy(fn, coarse, 0.03, 0.02, block_voxels=block)
         slow = band_occupancy_reference(fn, coarse, 0.03, 0.02)
         assert fast.occupancy.shape == slow.occupancy.shape

@@ -14,8 +14,9 @@ The band is found hierarchically, so that only a small part of the grid's distan
 either: blocks of ``block_voxels``³ voxels get d at their centre; a block with |d| > band_m + r
 (r the distance from its centre to its farthest voxel centre) has all its voxels farther than
 band_m from M_P and on one side of it (the segment to any of them is shorter than |d|, so it does
-not cross the surface), so the block takes that side; only the other blocks get per-voxel
-distances. The result equals the per-voxel rule above exactly (tested against it,
+not cross the surface), so the block takes that side; the other blocks split into eight (while
+their side is even) and the test repeats on the halves, a coarse-to-fine octree; only the cells
+left at the end get per-voxel distances. The result equals the per-voxel rule above exactly (tested against it,
 :func:`band_occupancy_reference`).
 
 The mesh is marching cubes (``skimage.measure.marching_cubes``, Lewiner) of that field at
@@ -99,6 +100,28 @@ def _default_padding(band_m: float, voxel_m: float) -> float:
     return (DENSE_PADDING_M if math.isinf(band_m) else band_m) + 2.0 * voxel_m
 
 
+def _cell_bounds(first: np.ndarray, size: int, n: np.ndarray, origin: np.ndarray,
+                 voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(centre (K, 3) world, radius (K,)) of cells of ``size``³ voxels from voxel index ``first``,
+    over their voxels inside the grid (a cell at the far edge may be partial)."""
+    last = np.minimum(first + size, n) - 1
+    return origin + 0.5 * (first + last) * voxel_m, 0.5 * np.linalg.norm(last - first, axis=1) * voxel_m
+
+
+def _cull(first: np.ndarray, size: int, n: np.ndarray, origin: np.ndarray, voxel_m: float, closed: TriMesh,
+          band_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(signed distance at each cell's centre, far (K,) bool): a far cell (|d| > band_m + r) has
+    all its voxels outside the band and on its centre's side of M_P (module docstring)."""
+    centre, radius = _cell_bounds(first, size, n, origin, voxel_m)
+    sdf, _ = capped_signed_distance(centre, closed)
+    return sdf, np.abs(sdf) > band_m + radius
+
+
+def _cell_voxels(first: np.ndarray, size: int, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((K * size³, 3) voxel indices of the cells, cell-major; (K * size³,) bool: inside the grid)."""
+    idx = (first[:, None, :] + np.indices((size,) * 3).reshape(3, -1).T[None]).reshape(-1, 3)
+    return idx, (idx < n).all(1)
+
 def band_occupancy(occupancy_fn: OccupancyFn, coarse_mesh: TriMesh, band_m: float, voxel_m: float,
                    padding_m: float | None = None, block_voxels: int = 4, chunk_points: int = 1 << 20
                    ) -> OccupancyGrid:
@@ -133,20 +156,25 @@ def band_occupancy(occupancy_fn: OccupancyFn, coarse_mesh: TriMesh, band_m: floa
     b = block_voxels
     nb = -(-n // b)
     blocks = np.indices(tuple(nb)).reshape(3, -1).T
-    # Each block's centre, over its voxels that lie inside the grid (the last block may be partial).
     first = blocks * b
-    last = np.minimum(first + b, n) - 1
-    centre = origin + 0.5 * (first + last) * voxel_m
-    radius = 0.5 * np.linalg.norm(last - first, axis=1) * voxel_m
-    sdf_block, _ = capped_signed_distance(centre, closed)
-    far = np.abs(sdf_block) > band_m + radius
+    sdf_block, far = _cull(first, b, n, origin, voxel_m, closed, band_m)
     inside = (sdf_block < 0).reshape(tuple(nb))
     occ[...] = np.repeat(np.repeat(np.repeat(inside, b, 0), b, 1), b, 2)[:n[0], :n[1], :n[2]]
-    near_blocks = blocks[~far]
-    if len(near_blocks):
-        offsets = np.indices((b, b, b)).reshape(3, -1).T
-        idx = (near_blocks[:, None, :] * b + offsets[None]).reshape(-1, 3)
-        evaluate(idx[(idx < n).all(1)])
+    first, size = first[~far], b
+    # coarse to fine: a kept cell of even side splits into eight, and those far from M_P take their
+    # own centre's side (each may differ from its parent's), down to cells of 2 (or an odd side):
+    # cells of one voxel would be the per-voxel evaluation itself
+    while len(first) and size > 2 and size % 2 == 0:
+        size //= 2
+        first = (first[:, None, :] + size * np.indices((2, 2, 2)).reshape(3, -1).T[None]).reshape(-1, 3)
+        first = first[(first < n).all(1)]
+        sdf_cell, far = _cull(first, size, n, origin, voxel_m, closed, band_m)
+        idx, ok = _cell_voxels(first[far], size, n)
+        occ[idx[ok, 0], idx[ok, 1], idx[ok, 2]] = np.repeat(sdf_cell[far] < 0, size ** 3)[ok]
+        first = first[~far]
+    if len(first):
+        idx, ok = _cell_voxels(first, size, n)
+        evaluate(idx[ok])
     return OccupancyGrid(occ, origin, float(voxel_m), queries)
 
 

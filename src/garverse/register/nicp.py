@@ -204,7 +204,7 @@ def _polish(x: np.ndarray, faces: np.ndarray, tgt: MeshProximity, lm: np.ndarray
         if config.polish_coverage_weight > 0:
             # target -> template: each target vertex pulls its nearest vertex (same filters as the
             # data term), so concave parts the forward term bridges (an armpit, a crotch) get covered
-            dist, near = cKDTree(xd).query(cov_pts, k=1)
+            dist, near = cKDTree(xd).query(cov_pts, k=1, workers=-1)
             keep = ((dist < config.max_distance) & ((vn[near] * cov_normals).sum(1) > cos_min) & coverage_mask[near])
             if keep.any():
                 j = torch.as_tensor(near[keep])
