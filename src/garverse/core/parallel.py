@@ -8,8 +8,8 @@ and only the results come back (pickled). ``concurrent.futures.ProcessPoolExecut
 process handling; what it lacks, handing a worker unpicklable state (a registrar closure, a
 loaded model) without a pickle round trip, is the module-level ``_TASK`` set just before the fork.
 
-Where ``fork`` is unavailable (Windows, or a platform that forbids it) the jobs run one after the
-other in this process, with the same results.
+Only on Linux: elsewhere ``fork`` is missing (Windows) or unsafe once system frameworks are
+loaded (macOS), and the jobs run one after the other in this process, with the same results.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from __future__ import annotations
 import importlib
 import multiprocessing
 import os
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Sequence, TypeVar
 
@@ -34,10 +35,10 @@ def _run(index: int):
 
 def usable_workers(requested: int, num_jobs: int) -> int:
     """How many processes :func:`map_forked` uses: ``requested`` capped by the jobs, the CPUs this
-    process may run on and 1 where ``fork`` is not available."""
+    process may run on, and 1 off Linux."""
     if requested < 1:
         raise ValueError(f"workers must be >= 1, got {requested}")
-    if "fork" not in multiprocessing.get_all_start_methods():
+    if not sys.platform.startswith("linux") or "fork" not in multiprocessing.get_all_start_methods():
         return 1
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return max(1, min(requested, num_jobs, cpus))
