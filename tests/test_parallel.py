@@ -71,3 +71,15 @@ def test_preloaded_modules_are_imported_before_the_fork():
 
     assert map_forked(job, [0, 1], workers=2, preload=("colorsys",)) == [True, True]
     assert "colorsys" in sys.modules
+
+
+@fork_only
+def test_a_dead_worker_falls_back_to_this_process():
+    parent = os.getpid()
+
+    def job(x):
+        if os.getpid() != parent:
+            os._exit(1)  # the worker dies without a word
+        return x + 1
+
+    assert map_forked(job, [1, 2, 3], workers=2) == [2, 3, 4]

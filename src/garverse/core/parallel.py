@@ -15,11 +15,15 @@ loaded (macOS), and the jobs run one after the other in this process, with the s
 from __future__ import annotations
 
 import importlib
+import logging
 import multiprocessing
 import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Sequence, TypeVar
+
+log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -47,7 +51,8 @@ def usable_workers(requested: int, num_jobs: int) -> int:
 def map_forked(fn: Callable[[T], R], items: Sequence[T], workers: int, preload: Sequence[str] = ()) -> list[R]:
     """``[fn(x) for x in items]``, in that order, computed by up to ``workers`` forked processes
     (:func:`usable_workers`; one: in this process). An exception raised by ``fn`` is raised here;
-    results must be picklable. ``preload``: modules ``fn`` imports lazily, imported here before the
+    results must be picklable. If a worker dies (killed, out of memory), the jobs are run again
+    here, one after the other. ``preload``: modules ``fn`` imports lazily, imported here before the
     fork so that the workers inherit them (a fresh worker per call would import them each time:
     open3d alone takes ~0.9 s)."""
     global _TASK
@@ -62,8 +67,11 @@ def map_forked(fn: Callable[[T], R], items: Sequence[T], workers: int, preload: 
     try:
         with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("fork")) as ex:
             return list(ex.map(_run, range(len(items))))
+    except BrokenProcessPool as exc:  # a worker died (killed, out of memory): do the jobs here
+        log.warning("a worker process died (%s); running the %d jobs in this process", exc, len(items))
     finally:
         _TASK = None
+    return [fn(x) for x in items]
 
 
 __all__ = ["map_forked", "usable_workers"]
