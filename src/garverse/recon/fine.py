@@ -416,7 +416,8 @@ def refine_person(rec, config: FineConfig, register: Registrar | None, workers: 
     and layered in the same order as the coarse level, the bind pose re-derived by inverse LBS with
     the same weights. A garment that cannot be refined stays coarse with its reason
     (``fine_skipped``); when the models cannot be loaded, every garment stays coarse and
-    ``rec.fine_skipped`` says why."""
+    ``rec.fine_skipped`` says why. ``workers``: processes refining the garments at once
+    (``core.parallel.map_forked``; the layering follows in this process, in order)."""
     import dataclasses
 
     import torch
