@@ -196,3 +196,30 @@ def test_scale_guard_keeps_a_mini_skirt_from_shrinking_the_template():
     rho = loops / tpl_loops
     assert old.prealignment.scale < rho / cfg.prealign_scale_tolerance  # unguarded: shrunk by the moved hem
     assert rho / cfg.prealign_scale_tolerance - 1e-9 <= new.prealignment.scale <= rho * cfg.prealign_scale_tolerance + 1e-9
+
+
+def test_near_caps_equals_the_brute_force_distance_to_the_cap_fans():
+    """``near_caps``: a target vertex is near a cap when its distance to the fan of an ordered
+    boundary curve (triangles to the curve's centroid) is below the threshold; unordered point
+    sets are skipped. Checked against the brute-force closest points of each fan."""
+    import trimesh
+
+    from garverse.core.mesh import TriMesh
+    from garverse.geometry.nearest import closest_points_brute_force
+    from garverse.register.pipeline import near_caps
+
+    rng = np.random.default_rng(3)
+    cyl = trimesh.creation.cylinder(radius=0.2, height=0.8, sections=48).subdivide()
+    target = TriMesh(np.asarray(cyl.vertices) + rng.normal(0, 0.003, cyl.vertices.shape), np.asarray(cyl.faces))
+    ang = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    curves = [np.c_[0.2 * np.cos(ang), 0.2 * np.sin(ang), np.full(40, z)] for z in (-0.4, 0.4)]
+    unordered = rng.normal(0, 0.05, (30, 3))
+    for distance in (0.004, 0.03):
+        expect = np.zeros(target.num_vertices, dtype=bool)
+        for c in curves:
+            fan = np.vstack([c, c.mean(0)])
+            faces = np.stack([np.arange(40), np.roll(np.arange(40), -1), np.full(40, 40)], axis=1)
+            expect |= closest_points_brute_force(fan, faces, target.vertices).distances < distance
+        got = near_caps(target, curves + [unordered], distance)
+        assert 0 < expect.sum() < target.num_vertices
+        np.testing.assert_array_equal(got, expect)

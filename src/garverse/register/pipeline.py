@@ -215,19 +215,21 @@ def near_caps(target: TriMesh, curves: Sequence[np.ndarray], distance: float) ->
     caps there). Unordered point sets (no polyline) are skipped."""
     from garverse.geometry.nearest import MeshProximity
 
-    vs, fs, base = [], [], 0
+    p = np.asarray(target.vertices, dtype=np.float64)
+    out = np.zeros(len(p), dtype=bool)
     for c in curves:
         c = np.asarray(c, dtype=np.float64)
         if len(c) < 3 or not is_ordered_loop(c):
             continue
         n = len(c)
-        vs.append(np.vstack([c, c.mean(0)]))
-        fs.append(base + np.stack([np.arange(n), np.roll(np.arange(n), -1), np.full(n, n)], axis=1))
-        base += n + 1
-    if not vs:
-        return np.zeros(target.num_vertices, dtype=bool)
-    fan = MeshProximity(np.vstack(vs), np.vstack(fs))
-    return fan.closest(target.vertices).distances < distance
+        fan = np.vstack([c, c.mean(0)])
+        # only the vertices in the fan's box grown by ``distance`` can be that close to it (most of
+        # the garment is not: the closest-point query of far points was 1.2 s on a dress)
+        cand = np.flatnonzero(((p >= fan.min(0) - distance) & (p <= fan.max(0) + distance)).all(axis=1))
+        if len(cand):
+            faces = np.stack([np.arange(n), np.roll(np.arange(n), -1), np.full(n, n)], axis=1)
+            out[cand] |= MeshProximity(fan, faces).closest(p[cand]).distances < distance
+    return out
 
 
 def _loop_length(points: np.ndarray) -> float:
