@@ -63,7 +63,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--split", default="val", choices=("val", "train"))
-    ap.add_argument("--parser", default=None, help="parser checkpoint (default: the shipped one)")
+    ap.add_argument("--parser", default=None,
+                    help="parser checkpoint for every photo (default: the shipped one, and the shipped cut-head one "
+                         "where the frame cut the head off, as garverse body chooses)")
     ap.add_argument("--out", default="/tmp/garverse_bench_parser")
     ap.add_argument("--cut-head", action="store_true",
                     help="remove each photo's rows above a line a quarter of the way from the shoulders to the "
@@ -81,7 +83,7 @@ def main() -> None:
     from PIL import Image
 
     from garverse.core.visibility import MASK_THRESHOLD
-    from garverse.recon.body_stage import _largest_component_near, person_box
+    from garverse.recon.body_stage import _largest_component_near, choose_parser, head_cut_off, person_box
     from garverse.vision.categories import guess_categories
     from garverse.vision.detect import NoPersonError, find_people
     from garverse.vision.masks import garment_masks
@@ -91,7 +93,6 @@ def main() -> None:
     from garverse.train.parser import ccp_class_lut, read_ccp
     from garverse.vision.parser import IGNORE_LABEL
 
-    parser = load_parser(args.parser)
     class_lut = ccp_class_lut(read_ccp(CCP))
     meta = json.loads((CCP / "labels.json").read_text())
     cats = {c: np.asarray(v) for c, v in meta["garverse_categories"].items()}
@@ -106,6 +107,7 @@ def main() -> None:
     layouts = {m: [] for m in methods}
     confusion = {m: {c: {p: 0 for p in CATS + ("missed",)} for c in CATS} for m in methods}
     times, failures, garment_rows = [], [], []
+    cut_head_photos = 0  # photos the cut-head parser read
     for pid in ids:
         rgb = np.asarray(Image.open(CCP / "images" / f"{pid}.jpg").convert("RGB"))
         lab = np.asarray(Image.open(CCP / "labels" / f"{pid}.png"))
@@ -131,6 +133,10 @@ def main() -> None:
             t = time.perf_counter()
             box = person_box(pm, obs.landmark_box) if args.no_head_room else \
                 person_box(pm, obs.landmark_box, obs.landmarks_uv, obs.visibility)
+            # as garverse body: the shipped parser, or the cut-head one where the frame cut the head off
+            cut_head = head_cut_off(pm, obs.landmarks_uv, obs.visibility)
+            cut_head_photos += int(cut_head and args.parser is None)
+            parser = load_parser(choose_parser(args.parser, cut_head))
             parsed = parse_person(parser, rgb, pm, box)
             times.append(time.perf_counter() - t)
             pred["parser"] = {g.category: g.visible for g in parsed.garments}
@@ -181,7 +187,8 @@ def main() -> None:
         return round(float(np.mean(v)), 3) if v else None
 
     summary = {"photos": len(ids), "no_person_found": failures,
-               "parser_seconds_median": round(statistics.median(times), 3) if times else None}
+               "parser_seconds_median": round(statistics.median(times), 3) if times else None,
+               "cut_head_parser_photos": cut_head_photos}
     for m in methods:
         summary[m] = {"iou_per_category": {c: mean(per_cat[m][c]) for c in CATS},
                       "iou_per_category_n": {c: len(per_cat[m][c]) for c in CATS},

@@ -191,6 +191,67 @@ def test_person_box_makes_room_for_a_head_cut_off_by_the_frame():
     assert person_box(mask, lbox) == (30.0, 0.0, 70.0, 190.0)
     seen = vis.copy()
     seen[MP["nose"]] = 1.0
-    assert person_box(mask, lbox, uv, seen) == (30.0, 0.0, 70.0, 190.0)
+    # the nose seen: room only when the top of the head would lie above the frame
+    assert person_box(mask, lbox, uv, seen)[1] == 10 - HEAD_TOP_ABOVE_SHOULDERS * 80
+    low = uv + [0, 60]  # shoulders 70 px down: the head (48 px) fits in the frame
+    assert person_box(mask, lbox, low, seen) == (30.0, 0.0, 70.0, 190.0)
     lower = np.roll(mask, 5, axis=0)
     assert person_box(lower, lbox, uv, vis)[1] == 5.0
+
+
+def test_the_cut_head_parser_reads_people_whose_head_the_frame_cut_off():
+    """``head_cut_off`` by hand (the rule person_box's head room uses), and ``choose_parser``: a
+    given checkpoint always, else the shipped parser, or the shipped cut-head one for a cut head."""
+    from pathlib import Path
+
+    from garverse.recon.body_stage import choose_parser, head_cut_off
+    from garverse.vision.parser import shipped_parser_path
+    from garverse.vision.person import MP
+
+    mask = np.zeros((200, 100), bool)
+    mask[0:190, 30:70] = True
+    vis = np.ones(33)
+    vis[:11] = 0.0
+    uv = np.zeros((33, 2))
+    assert head_cut_off(mask, uv, vis)
+    assert not head_cut_off(np.roll(mask, 5, axis=0), uv, vis)  # the mask is below the top row
+    seen = vis.copy()
+    seen[MP["nose"]] = 1.0
+    assert not head_cut_off(mask, uv, seen)
+    tall = uv.copy()
+    tall[[MP["left_shoulder"], MP["right_shoulder"]], 1] = 20
+    tall[[MP["left_hip"], MP["right_hip"]], 1] = 120  # the head top 60 px above the shoulders
+    assert head_cut_off(mask, tall, seen)  # the nose "seen", the head outside the frame
+    assert not head_cut_off(mask, tall + [0, 50], seen)
+    no_hips = vis.copy()
+    no_hips[MP["left_hip"]] = 0.0
+    assert not head_cut_off(mask, uv, no_hips)
+    assert not head_cut_off(np.zeros_like(mask), uv, vis)
+
+    whole, cut = Path(str(shipped_parser_path())), Path(str(shipped_parser_path(cut_head=True)))
+    assert cut.is_file() and cut != whole
+    assert Path(choose_parser(None, False)) == whole and Path(choose_parser(None, True)) == cut
+    assert choose_parser("mine.safetensors", True) == "mine.safetensors"
+
+
+@pytest.mark.slow
+@requires_real("ryota.png")
+def test_garverse_body_reads_a_photo_cut_at_the_shoulders_with_the_cut_head_parser(tmp_path):
+    import json
+
+    from PIL import Image
+
+    from garverse.cli.main import main as cli_main
+    from garverse.io.image import load_image
+    from garverse.vision.person import MP, run_pose
+
+    rgb = load_image(REAL / "ryota.png").rgb
+    uv = run_pose(rgb).landmarks_uv
+    shoulder_v = uv[[MP["left_shoulder"], MP["right_shoulder"]], 1].min()
+    mouth_v = uv[[MP["mouth_left"], MP["mouth_right"]], 1].max()
+    photo = tmp_path / "cut.png"
+    Image.fromarray(np.ascontiguousarray(rgb[int(shoulder_v - 0.1 * (shoulder_v - mouth_v)):])).save(photo)
+    assert cli_main(["body", str(photo), "--out", str(tmp_path / "out")]) == 0
+    report = json.loads(next((tmp_path / "out").rglob("report.json")).read_text())
+    assert report["parser"]["model"] == "shipped_cut_head"
+    assert {g["category"] for g in report["garments"]} & {"top", "coat", "dress"}

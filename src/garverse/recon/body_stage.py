@@ -51,7 +51,8 @@ class BodyStageConfig:
     (``vision.parsed_masks``, trained on real labelled photos) or GrabCut seeded from body regions
     (``vision.masks``, categories by ``vision.categories``' rules), kept for comparison."""
     parser_model: str | None = None
-    """A ``garverse train parser`` checkpoint; None: the shipped parser."""
+    """A ``garverse train parser`` checkpoint; None: the shipped parser, and for a person whose head
+    the frame cut off (:func:`head_cut_off`) the shipped parser trained for such photos."""
     landmark_offsets: Literal["none", "calibrated"] = "none"
     """"none": take MediaPipe's landmarks for anny's COCO keypoints; "calibrated": fit them where
     they sit on anny on synthetic renders (the shipped offsets of
@@ -81,6 +82,7 @@ class BodyStageResult:
     timings_s: dict
     left_right_corrected: bool = False  # MediaPipe's back-view left/right swap undone
     tracked: bool = False  # found by tracking the pose network from a region (vision.roi_pose)
+    parser_model: str | None = None  # the parser checkpoint that gave the masks (None: not the parser)
 
 
 def _largest_component_near(mask: np.ndarray, box) -> np.ndarray:
@@ -163,25 +165,73 @@ def process_photo(path: str | os.PathLike, config: BodyStageConfig = BodyStageCo
 
     t = time.perf_counter()
     _, torso_m, legs_m = body_part_masks(fit, body.faces, body.skin_weights.numpy(), body.bone_labels, image.size)
+    parser_used = None
     if garment_mask_path is not None:
         labels = read_mask(garment_mask_path, image.original_size)
         masks = masks_from_labels(resize_mask(labels, image.size))
     elif config.garment_masks == "parser":
         # the landmarks' and the mask's box, with room for a head the frame cut off
         box = person_box(person_mask, obs.landmark_box, obs.landmarks_uv, obs.visibility)
-        masks = parser_masks(image.rgb, person_mask, box, uv, vis, torso_m, legs_m,
-                             config.parser_model)
+        parser_used = choose_parser(config.parser_model,
+                                    head_cut_off(person_mask, obs.landmarks_uv, obs.visibility))
+        masks = parser_masks(image.rgb, person_mask, box, uv, vis, torso_m, legs_m, parser_used)
     else:
         masks = garment_masks(image.rgb, person_mask, uv, vis, torso_m, legs_m)
     timings["garment_masks"] = time.perf_counter() - t
     return BodyStageResult(image, fit, person_mask, masks, uv, vis, len(people),
                            [list(map(float, p.landmark_box)) for p in people], timings,
-                           obs.left_right_corrected, obs.tracked)
+                           obs.left_right_corrected, obs.tracked, parser_used)
 
 
 #: The top of the head lies about this many torso lengths (shoulder midpoint to hip midpoint)
 #: above the shoulder midpoint (anny's adults, upright: 0.55-0.65).
 HEAD_TOP_ABOVE_SHOULDERS = 0.6
+
+
+def head_cut_off(person_mask: np.ndarray, landmarks_uv: np.ndarray, visibility: np.ndarray) -> bool:
+    """Whether the frame cut this person's head off: their mask reaches the image's top row, the
+    shoulders and hips are seen, and either the head is not (nose below visibility 0.5) or the top
+    of the head (HEAD_TOP_ABOVE_SHOULDERS torso lengths above the shoulders) lies above the frame.
+    (The second: the pose network squeezes a cut head into the frame at visibility ~1; 15 of 45 CCP
+    val photos cut a quarter of the way from the shoulders to the mouth had the nose "seen".)"""
+    from garverse.vision.person import MP, VISIBILITY_SEEN
+
+    ys = np.nonzero(person_mask.any(axis=1))[0]
+    if not len(ys) or ys.min() > 1:
+        return False
+    body = [MP[n] for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")]
+    if not (visibility[body] >= VISIBILITY_SEEN).all():
+        return False
+    shoulders = landmarks_uv[body[:2]].mean(0)
+    torso = float(np.linalg.norm(shoulders - landmarks_uv[body[2:]].mean(0)))
+    return bool(visibility[MP["nose"]] < VISIBILITY_SEEN or shoulders[1] - HEAD_TOP_ABOVE_SHOULDERS * torso < 0)
+
+
+def choose_parser(parser_model: str | None, cut_head: bool) -> str:
+    """The parser checkpoint for a person: ``parser_model`` when given; else the shipped parser, or
+    for a head the frame cut off (``cut_head``) the shipped parser trained for such photos, where it
+    is installed. (The whole-person parser's garment union IoU falls from 0.80 to 0.55 on CCP val
+    photos cut at the shoulders; the cut-head one gives 0.74 there and loses 0.02 of layout
+    accuracy on whole photos: docs/parser.md.)"""
+    from garverse.vision.parser import shipped_parser_path
+
+    if parser_model is not None:
+        return str(parser_model)
+    if cut_head and shipped_parser_path(cut_head=True).is_file():
+        return str(shipped_parser_path(cut_head=True))
+    return str(shipped_parser_path())
+
+
+def _parser_label(path: str | None) -> str | None:
+    """report.json's name of a parser checkpoint: "shipped", "shipped_cut_head" or its path."""
+    from garverse.vision.parser import shipped_parser_path
+
+    if path is None:
+        return None
+    for label, cut in (("shipped", False), ("shipped_cut_head", True)):
+        if Path(path).resolve() == Path(str(shipped_parser_path(cut_head=cut))).resolve():
+            return label
+    return str(path)
 
 
 def person_box(person_mask: np.ndarray, landmark_box, landmarks_uv: np.ndarray | None = None,
@@ -198,14 +248,13 @@ def person_box(person_mask: np.ndarray, landmark_box, landmarks_uv: np.ndarray |
     if len(ys):
         x0, y0 = min(x0, xs.min()), min(y0, ys.min())
         x1, y1 = max(x1, xs.max() + 1.0), max(y1, ys.max() + 1.0)
-    if landmarks_uv is not None and visibility is not None and len(ys) and ys.min() <= 1:
-        from garverse.vision.person import MP, VISIBILITY_SEEN
+    if landmarks_uv is not None and visibility is not None and head_cut_off(person_mask, landmarks_uv, visibility):
+        from garverse.vision.person import MP
 
         body = [MP[n] for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")]
-        if visibility[MP["nose"]] < VISIBILITY_SEEN and (visibility[body] >= VISIBILITY_SEEN).all():
-            shoulders = landmarks_uv[body[:2]].mean(0)
-            torso = float(np.linalg.norm(shoulders - landmarks_uv[body[2:]].mean(0)))
-            y0 = min(y0, float(shoulders[1]) - HEAD_TOP_ABOVE_SHOULDERS * torso)
+        shoulders = landmarks_uv[body[:2]].mean(0)
+        torso = float(np.linalg.norm(shoulders - landmarks_uv[body[2:]].mean(0)))
+        y0 = min(y0, float(shoulders[1]) - HEAD_TOP_ABOVE_SHOULDERS * torso)
     return x0, y0, x1, y1
 
 
@@ -334,7 +383,7 @@ def run_body_stage(path: str | os.PathLike, out_dir: str | os.PathLike,
                       "files": {k: BODY_OUTPUT_FILES.garment_mask(g.category, k) for k in ("visible", "amodal")}}
                      for g in res.masks.garments],
         **({} if res.masks.parser_labels is None else {"parser": {
-            "classes": list(PARSER_CLASSES), "model": str(config.parser_model) if config.parser_model else "shipped"}}),
+            "classes": list(PARSER_CLASSES), "model": _parser_label(res.parser_model)}}),
         "fit_energies": res.fit.losses,
         "keypoints_uv_fitted_original_px": img.processed_to_original_uv(res.fit.keypoints_uv).tolist(),
     }

@@ -192,13 +192,17 @@ def crop_affine(frame: Sequence[float], out_hw: tuple[int, int]) -> np.ndarray:
 
 #: Where the shipped parser lives (``garverse train parser --preset ship``; provenance beside it).
 SHIPPED_PARSER = "parser/garment_parser.safetensors"
+#: The shipped parser for people whose head the frame cut off: the shipped one fine-tuned with
+#: ``--cut-head-augment`` (provenance beside it; docs/parser.md, session 11).
+SHIPPED_PARSER_CUT_HEAD = "parser_cut_head/garment_parser.safetensors"
 
 
-def shipped_parser_path():
-    """Path of the shipped parser checkpoint (it may be absent in a development tree)."""
+def shipped_parser_path(cut_head: bool = False):
+    """Path of the shipped parser checkpoint, or of the one for photos that cut the head off (either
+    may be absent in a development tree)."""
     from importlib.resources import files
 
-    return files("garverse.assets").joinpath(SHIPPED_PARSER)
+    return files("garverse.assets").joinpath(SHIPPED_PARSER_CUT_HEAD if cut_head else SHIPPED_PARSER)
 
 
 @dataclass(frozen=True, eq=False)
