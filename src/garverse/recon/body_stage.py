@@ -202,9 +202,17 @@ def head_cut_off(person_mask: np.ndarray, landmarks_uv: np.ndarray, visibility: 
     body = [MP[n] for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")]
     if not (visibility[body] >= VISIBILITY_SEEN).all():
         return False
-    shoulders = landmarks_uv[body[:2]].mean(0)
-    torso = float(np.linalg.norm(shoulders - landmarks_uv[body[2:]].mean(0)))
-    return bool(visibility[MP["nose"]] < VISIBILITY_SEEN or shoulders[1] - HEAD_TOP_ABOVE_SHOULDERS * torso < 0)
+    return bool(visibility[MP["nose"]] < VISIBILITY_SEEN or _head_top_v(landmarks_uv) < 0)
+
+
+def _head_top_v(landmarks_uv: np.ndarray) -> float:
+    """Image row of the top of the head: HEAD_TOP_ABOVE_SHOULDERS torso lengths (shoulder midpoint
+    to hip midpoint) above the shoulder midpoint of the BlazePose landmarks."""
+    from garverse.vision.person import MP
+
+    shoulders = landmarks_uv[[MP["left_shoulder"], MP["right_shoulder"]]].mean(0)
+    hips = landmarks_uv[[MP["left_hip"], MP["right_hip"]]].mean(0)
+    return float(shoulders[1]) - HEAD_TOP_ABOVE_SHOULDERS * float(np.linalg.norm(shoulders - hips))
 
 
 def choose_parser(parser_model: str | None, cut_head: bool) -> str:
@@ -249,12 +257,7 @@ def person_box(person_mask: np.ndarray, landmark_box, landmarks_uv: np.ndarray |
         x0, y0 = min(x0, xs.min()), min(y0, ys.min())
         x1, y1 = max(x1, xs.max() + 1.0), max(y1, ys.max() + 1.0)
     if landmarks_uv is not None and visibility is not None and head_cut_off(person_mask, landmarks_uv, visibility):
-        from garverse.vision.person import MP
-
-        body = [MP[n] for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")]
-        shoulders = landmarks_uv[body[:2]].mean(0)
-        torso = float(np.linalg.norm(shoulders - landmarks_uv[body[2:]].mean(0)))
-        y0 = min(y0, float(shoulders[1]) - HEAD_TOP_ABOVE_SHOULDERS * torso)
+        y0 = min(y0, _head_top_v(landmarks_uv))
     return x0, y0, x1, y1
 
 

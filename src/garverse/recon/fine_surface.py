@@ -16,8 +16,8 @@ either: blocks of ``block_voxels``³ voxels get d at their centre; a block with 
 band_m from M_P and on one side of it (the segment to any of them is shorter than |d|, so it does
 not cross the surface), so the block takes that side; the other blocks split into eight (while
 their side is even) and the test repeats on the halves, a coarse-to-fine octree; only the cells
-left at the end get per-voxel distances. The result equals the per-voxel rule above exactly (tested against it,
-:func:`band_occupancy_reference`).
+left at the end get per-voxel distances. The result equals the per-voxel rule above exactly
+(tested against it, :func:`band_occupancy_reference`).
 
 The mesh is marching cubes (``skimage.measure.marching_cubes``, Lewiner) of that field at
 ``level`` (0.5) on the grid padded by one empty voxel (so it is closed), faces counter-clockwise
@@ -121,6 +121,7 @@ def _cell_voxels(first: np.ndarray, size: int, n: np.ndarray) -> tuple[np.ndarra
     """((K * size³, 3) voxel indices of the cells, cell-major; (K * size³,) bool: inside the grid)."""
     idx = (first[:, None, :] + np.indices((size,) * 3).reshape(3, -1).T[None]).reshape(-1, 3)
     return idx, (idx < n).all(1)
+
 
 def band_occupancy(occupancy_fn: OccupancyFn, coarse_mesh: TriMesh, band_m: float, voxel_m: float,
                    padding_m: float | None = None, block_voxels: int = 4, chunk_points: int = 1 << 20

@@ -13,8 +13,8 @@ vertices and their fitted positions (L_b); B: incidence again and T: rest edge l
 current edge directions (the edge-length part of L_reg, linearised as in ARAP's local step).
 
 Speed: with W fixed per stage the normal matrix K = A^T A is fixed per stage, so each stage
-factorises K once (SuperLU in symmetric mode, minimum-degree ordering on A^T + A) and every ICP iteration is two
-triangular solves. Rejected correspondences get U_i = current position ("stay put") instead of a
+factorises K once (SuperLU in symmetric mode, minimum-degree ordering on A^T + A) and every ICP
+iteration is two triangular solves. Rejected correspondences get U_i = current position ("stay put") instead of a
 zero weight, which keeps K fixed. Trimesh's nricp_amberg refactorises every iteration.
 
 After the linear stages, a short Adam polish minimises the nonlinear L_nicp on vertex positions:

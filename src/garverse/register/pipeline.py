@@ -224,7 +224,7 @@ def near_caps(target: TriMesh, curves: Sequence[np.ndarray], distance: float) ->
         n = len(c)
         fan = np.vstack([c, c.mean(0)])
         # only the vertices in the fan's box grown by ``distance`` can be that close to it (most of
-        # the garment is not: the closest-point query of far points was 1.2 s on a dress)
+        # the garment lies outside every cap's box)
         cand = np.flatnonzero(((p >= fan.min(0) - distance) & (p <= fan.max(0) + distance)).all(axis=1))
         if len(cand):
             faces = np.stack([np.arange(n), np.roll(np.arange(n), -1), np.full(n, n)], axis=1)

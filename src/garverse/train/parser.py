@@ -100,7 +100,8 @@ class ParserAugment:
 
 #: The default augmentation plus people cut off at the shoulders and faces hidden (issue 11: users'
 #: photos; detection finds such people since ``vision.roi_pose``): ``garverse train parser
-#: --cut-head-augment``. Not in the ship preset yet (docs/parser.md, "Photos cut at the shoulders").
+#: --cut-head-augment``. Not in the ship preset: the shipped parser for heads cut off by the frame
+#: (``vision.parser.SHIPPED_PARSER_CUT_HEAD``) is the shipped one fine-tuned with it (docs/parser.md).
 CUT_AND_HIDDEN = ParserAugment(cut_head_prob=0.2, hide_face_prob=0.1)
 
 
