@@ -3,7 +3,8 @@ benchmark): the silhouette IoU of each reconstructed garment's projection with i
 and whether its category matches the labels.
 
     .venv/bin/python benchmarks/bench_ccp.py [--limit 90] [--out /tmp/garverse_bench_ccp] [--no-fit]
-        [--level coarse|fine] [--registration full|quick|refine] [--body-weight W]
+        [--level coarse|fine] [--registration full|quick|refine] [--body-weight W] [--split val|train]
+        [--no-free-form]
 
 ``--level coarse`` (default) measures the coarse garments, ``fine`` the fine level's (the shipped
 fine networks, registered with ``register.curve_targets.register_to_curves``): the same files, so
@@ -44,9 +45,13 @@ REGION_CATEGORIES = {"upper": ("top", "coat"), "lower": ("pant", "skirt"), "full
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--limit", type=int, default=90, help="the first N val photos")
+    ap.add_argument("--limit", type=int, default=90, help="the first N photos of the split")
+    ap.add_argument("--split", default="val", choices=("val", "train"),
+                    help="val (report) or train (choose settings on these, not on val)")
     ap.add_argument("--out", default="/tmp/garverse_bench_ccp")
     ap.add_argument("--no-fit", action="store_true")
+    ap.add_argument("--no-free-form", action="store_true",
+                    help="the silhouette fit without its free-form stage (PCA and placement only, as before session 12)")
     ap.add_argument("--garment-masks", default="parser", choices=("parser", "grabcut", "labels"))
     ap.add_argument("--level", choices=("coarse", "fine"), default="coarse")
     ap.add_argument("--registration", choices=("full", "quick", "refine"), default=None)
@@ -69,7 +74,7 @@ def main() -> None:
 
     meta = json.loads((CCP / "labels.json").read_text())
     cats = {c: np.asarray(v) for c, v in meta["garverse_categories"].items()}
-    val = json.loads((CCP / "split.json").read_text())["val"][:args.limit]
+    val = json.loads((CCP / "split.json").read_text())[args.split][:args.limit]
     cfg = dataclasses.replace(ReconstructConfig(), level=args.level)
     if args.registration:
         cfg = dataclasses.replace(cfg, fine=dataclasses.replace(cfg.fine, registration=args.registration))
@@ -80,9 +85,12 @@ def main() -> None:
         cfg.body, garment_masks="parser" if args.garment_masks == "labels" else args.garment_masks))
     if args.no_fit:
         cfg = dataclasses.replace(cfg, silhouette_fit=None)
-    elif args.body_weight is not None:
-        cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit,
-                                                                          body_weight=args.body_weight))
+    else:
+        if args.body_weight is not None:
+            cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit,
+                                                                              body_weight=args.body_weight))
+        if args.no_free_form:
+            cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit, free_form=None))
     ious, right, rows, cat_ious, union_ious, own_ious, inside = [], [], [], [], [], {}, []
     for pid in val:
         labels = np.asarray(Image.open(CCP / "labels" / f"{pid}.png"))
@@ -132,7 +140,7 @@ def main() -> None:
                     ious.append(0.0)
         rows.append({"photo": pid, "garments": found, "labelled": sorted(present)})
         print(json.dumps(rows[-1]), flush=True)
-    print(f"CCP val, {len(val)} photos: garment silhouette IoU (region labels) median {statistics.median(ious):.3f}, "
+    print(f"CCP {args.split}, {len(val)} photos: garment silhouette IoU (region labels) median {statistics.median(ious):.3f}, "
           f"mean {statistics.mean(ious):.3f} over {len(ious)} garments; category right "
           f"{sum(right)}/{len(right)}")
     print(f"per-category IoU (each reconstructed garment against its category's labels; labelled garments "

@@ -283,12 +283,14 @@ def test_package_configs_round_trip_through_json():
     from garverse.body.fit import FitConfig
     from garverse.body.phenotypes import PhenotypeRanges
     from garverse.render.appearance import AppearanceConfig
+    from garverse.recon.reconstruct import ReconstructConfig
     from garverse.render.cameras import CameraConfig
     from garverse.sim.config import PRESETS as SIM_PRESETS
     from garverse.synth.config import PRESETS as SYNTH_PRESETS
 
     configs = [FitConfig(), AppearanceConfig(pattern_weights=(("dots", 1.0),)), CameraConfig(width=300, height=200),
-               PhenotypeRanges(age=(0.5, 0.6)), *SIM_PRESETS.values(), *SYNTH_PRESETS.values()]
+               PhenotypeRanges(age=(0.5, 0.6)), *SIM_PRESETS.values(), *SYNTH_PRESETS.values(),
+               ReconstructConfig()]  # nested: the silhouette fit and its free-form stage
     for c in configs:
         assert dataclass_from_dict(type(c), json.loads(json.dumps(dataclass_to_dict(c)))) == c, type(c).__name__
 

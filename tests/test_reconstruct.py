@@ -128,6 +128,8 @@ def test_reconstruct_cli_on_a_real_photo(tmp_path, capsys):
         assert sil.shape == (report["original_size"][1], report["original_size"][0])
         assert set(np.unique(sil)) <= {0, 255} and sil.max() == 255
         assert 0.2 < g["silhouette_iou"]["amodal"] <= 1.0
+        fit = g["silhouette_fit"]  # the PCA stage, then the free-form stage (on by default)
+        assert fit["iou_visible"][1] > fit["iou_visible"][0] and 0.0 < fit["free_form_rms_m"] < 0.1
     for name in ("body.glb", "overlay.png", "views.png", "manifest.json", "pant.obj", "top.glb"):
         assert (d / name).is_file(), name
     assert "ryota.png" in capsys.readouterr().out  # the summary table

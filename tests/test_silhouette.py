@@ -28,6 +28,7 @@ STAY_MIN_IOU = 0.98
 STAY_MAX_TRANSLATION_M = 0.005
 STAY_MAX_LOG_SCALE = 0.01
 STAY_MAX_COEFFICIENT_CHANGE_STD = 0.2
+FREE_FORM_MIN_GAIN = 0.02  # IoU the free-form stage adds on a shape the PCA cannot make
 #: fast op vs naive reference, float64
 VALUE_ATOL = 1e-12
 GRAD_ATOL = 1e-9
@@ -441,3 +442,70 @@ def test_fit_with_the_body_keeps_the_garment_out_of_it(garment):
     assert inside(alone.vertices_world) > 0.02         # without the body its waist sinks in (4 %)
     assert inside(worn.vertices_world) < 0.005
     assert worn.iou_visible_after > 0.8                # measured 0.85 (alone 0.95: the body costs IoU)
+
+
+def test_free_form_stage_fits_what_the_pca_cannot(garment):
+    """A hem squeezed along x only (an elliptic hem): outside the span of the PCA's flare, length and
+    lean, so the PCA stage stops short; the free-form stage's smooth displacement gets closer."""
+    from garverse.recon.silhouette_fit import FreeFormConfig
+
+    g = garment
+    target = g["posed"](g["alpha_true"])
+    depth = np.clip((0.9 - target[:, 2]) / 0.5, 0.0, 1.0)  # 0 at the waist, 1 at the hem
+    squeezed = target.copy()
+    squeezed[:, 0] *= 1.0 - 0.45 * depth
+    mask = hard_silhouette(squeezed, g["faces"], g["camera"])
+    pca_only = _fit(g, g["alpha_true"], mask, mask)
+    ff = FreeFormConfig()
+    both = _fit(g, g["alpha_true"], mask, mask, replace(SilhouetteFitConfig(), free_form=ff))
+    assert pca_only.free_form_rms_m == 0.0 and both.free_form_rms_m > 0.002
+    assert both.iou_visible_after > pca_only.iou_visible_after + FREE_FORM_MIN_GAIN
+    assert pca_only.num_iterations < both.num_iterations <= pca_only.num_iterations + ff.iterations
+    assert both.loss_history.shape == (both.num_iterations,)
+    np.testing.assert_allclose(both.coefficients, pca_only.coefficients, atol=1e-6)  # the PCA stage is the same
+    # smooth: along every edge the displacement changes by well under the edge's length (a spike or
+    # a fold would change it by more than the length); the squeeze itself needs up to ~0.45
+    e = np.concatenate([g["faces"][:, [0, 1]], g["faces"][:, [1, 2]], g["faces"][:, [2, 0]]])
+    d = both.vertices_world - pca_only.vertices_world
+    x = pca_only.vertices_world
+    strain = np.linalg.norm(d[e[:, 0]] - d[e[:, 1]], axis=1) / np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1)
+    assert strain.max() < 0.6 and np.linalg.norm(d, axis=1).max() > 0.01
+
+
+def test_free_form_stage_stays_put_on_its_own_masks(garment):
+    from garverse.recon.silhouette_fit import FreeFormConfig
+
+    g = garment
+    mask = hard_silhouette(g["posed"](g["alpha_true"]), g["faces"], g["camera"])
+    r = _fit(g, g["alpha_true"], mask, mask, replace(SilhouetteFitConfig(), free_form=FreeFormConfig()))
+    assert r.iou_visible_after > STAY_MIN_IOU and r.free_form_rms_m < 0.001
+    # Adam's normalised steps random-walk along what the silhouette does not see (the reason for
+    # L-BFGS): same fit, several times the drift
+    adam = _fit(g, g["alpha_true"], mask, mask,
+                replace(SilhouetteFitConfig(), free_form=FreeFormConfig(optimizer="adam")))
+    assert adam.free_form_rms_m > 3 * r.free_form_rms_m
+    with pytest.raises(ValueError):
+        FreeFormConfig(num_modes=0)
+    with pytest.raises(ValueError):
+        FreeFormConfig(in_plane_cost=0.0)
+    with pytest.raises(ValueError):
+        FreeFormConfig(optimizer="sgd")
+
+
+def test_free_form_stage_skips_a_mostly_hidden_garment(garment):
+    """A garment seen through a strip (a top under a coat) gets the PCA stage only: the free-form
+    stage needs ``min_visible_fraction`` of its amodal mask seen."""
+    from garverse.recon.silhouette_fit import FreeFormConfig
+
+    g = garment
+    amodal = hard_silhouette(g["posed"](g["alpha_true"]), g["faces"], g["camera"])
+    cols = np.flatnonzero(amodal.any(0))
+    visible = amodal.copy()
+    visible[:, cols.min() + (cols.max() - cols.min()) // 5:] = False  # a strip of a fifth of the width
+    cfg = replace(SilhouetteFitConfig(), free_form=FreeFormConfig())
+    r = _fit(g, g["alpha_true"], visible, amodal, cfg)
+    assert r.visible_fraction == pytest.approx(visible.sum() / amodal.sum()) and r.visible_fraction < 0.3
+    assert r.free_form_rms_m == 0.0 and r.num_iterations == cfg.iterations
+    opened = _fit(g, g["alpha_true"], visible, amodal,
+                  replace(cfg, free_form=FreeFormConfig(min_visible_fraction=0.0)))
+    assert opened.free_form_rms_m > 0.0

@@ -119,3 +119,22 @@ def test_edge_lengths_are_reasonable():
         length = np.linalg.norm(t.mesh.vertices[e[:, 0]] - t.mesh.vertices[e[:, 1]], axis=1)
         assert np.median(length) < 0.03
         assert length.max() < 0.12
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_shipped_smooth_modes_match_a_fresh_computation(category):
+    """The shipped ``<category>_modes.npz`` (float16 modes) against ``_compute_smooth_modes`` of the
+    template's faces: same eigenvalues, and the same subspace for the first 40 modes (the last few
+    may mix with the next, unshipped ones where eigenvalues are close)."""
+    from garverse.garment.templates import SHIPPED_MODES, assets_dir, template_smooth_modes
+    from garverse.geometry.topology import _compute_smooth_modes
+
+    t = get_template(category)
+    assert (assets_dir() / f"{category}_modes.npz").is_file()
+    vals, modes = template_smooth_modes(category)
+    fresh_vals, fresh = _compute_smooth_modes(np.asarray(t.mesh.faces, np.int64), t.mesh.num_vertices, SHIPPED_MODES)
+    np.testing.assert_allclose(vals, fresh_vals, rtol=1e-6, atol=1e-9)
+    k = 40
+    overlap = np.linalg.svd(modes[:, :k].T @ fresh[:, :k], compute_uv=False)  # cosines of principal angles
+    assert overlap.min() > 0.999
+    np.testing.assert_allclose(modes.T @ modes, np.eye(SHIPPED_MODES), atol=5e-3)  # float16 round-off

@@ -33,6 +33,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--person-mask", default=None, help="PNG person mask overriding the automatic one; one photo only")
     p.add_argument("--max-side", type=int, default=None, help="longest side processed (larger photos are downscaled)")
     p.add_argument("--no-fit", action="store_true", help="skip the silhouette fit (the plain LBS-posed garments)")
+    p.add_argument("--no-free-form", action="store_true",
+                   help="the silhouette fit without its free-form stage (PCA coefficients and placement only)")
     p.add_argument("--coarse-model", default="shipped",
                    help="coarse estimator checkpoint (garverse train coarse); 'shipped' (default): the shipped "
                         "estimator; 'none': each category's mean garment, fitted to the masks")
@@ -91,6 +93,8 @@ def run(args) -> int:
     base = dataclasses.replace(base, body=dataclasses.replace(base.body, **mask_settings(args)))
     if args.no_fit:
         base = dataclasses.replace(base, silhouette_fit=None)
+    elif args.no_free_form:
+        base = dataclasses.replace(base, silhouette_fit=dataclasses.replace(base.silhouette_fit, free_form=None))
     if args.max_side:
         base = dataclasses.replace(base, body=dataclasses.replace(base.body, max_side_px=args.max_side))
     fine = dataclasses.replace(base.fine, normal_model=args.normal_model, implicit_model=args.implicit_model,

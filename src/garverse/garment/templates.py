@@ -129,6 +129,45 @@ def get_template(category: str) -> GarmentTemplate:
     return template
 
 
+#: Smooth modes shipped per template (``<category>_modes.npz``; the silhouette fit's free-form basis).
+SHIPPED_MODES = 48
+
+
+def save_template_modes(category: str, directory: Path | None = None, num_modes: int = SHIPPED_MODES) -> Path:
+    """Write the template's ``num_modes`` smoothest modes (``geometry.topology.smooth_modes``) to
+    ``<category>_modes.npz``: eigenvalues float64, modes float16 (0.8 MB a template; they only span
+    the fit's displacement, so 3 significant digits are plenty), and the sha1 of the faces they
+    belong to. Computing them takes 0.2-0.5 s a template; reading them, milliseconds."""
+    from garverse.geometry.topology import _modes_key, smooth_modes
+
+    t = get_template(category)
+    vals, vecs = smooth_modes(t.mesh.faces, t.mesh.num_vertices, num_modes)
+    path = (Path(directory) if directory is not None else assets_dir()) / f"{t.category}_modes.npz"
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, eigenvalues=vals, modes=vecs.astype(np.float16),
+                                faces_sha1=np.array(_modes_key(t.mesh.faces, t.mesh.num_vertices, 0)[0]))
+    return path
+
+
+def template_smooth_modes(category: str, num_modes: int = SHIPPED_MODES) -> tuple[np.ndarray, np.ndarray]:
+    """``geometry.topology.smooth_modes`` of the category's template, read from its shipped
+    ``<category>_modes.npz`` when that file has ``num_modes`` modes of these very faces (and put in
+    that function's cache, so later calls with the template's faces find them), computed otherwise."""
+    from garverse.geometry.topology import _modes_key, remember_smooth_modes, smooth_modes
+
+    t = get_template(category)
+    path = assets_dir() / f"{t.category}_modes.npz"
+    if path.is_file():
+        with np.load(path) as data:
+            same = (str(data["faces_sha1"]) == _modes_key(t.mesh.faces, t.mesh.num_vertices, 0)[0]
+                    and data["modes"].shape == (t.mesh.num_vertices, num_modes))
+            if same:
+                remember_smooth_modes(t.mesh.faces, t.mesh.num_vertices, data["eigenvalues"],
+                                      data["modes"].astype(np.float64))
+    return smooth_modes(t.mesh.faces, t.mesh.num_vertices, num_modes)
+
+
 def template_metadata(category: str) -> dict:
     return json.loads((assets_dir() / f"{validate_category(category)}.json").read_text())
 
@@ -141,6 +180,8 @@ def main() -> None:
     for cat in CATEGORIES:
         t = build_template(cat)
         save_template(t)
+        get_template.cache_clear()
+        save_template_modes(cat)
         print(f"{cat}: {t.mesh.num_vertices} vertices, boundaries {t.boundary_names}")
 
 

@@ -230,5 +230,69 @@ def uniform_laplacian(faces: np.ndarray, num_vertices: int) -> sp.csr_matrix:
     return (sp.identity(num_vertices, format="csr") - inv @ adj).tocsr()
 
 
+def graph_laplacian(faces: np.ndarray, num_vertices: int) -> sp.csr_matrix:
+    """The combinatorial (symmetric) graph Laplacian K = D - A of the edge graph: x^T K x is the
+    sum over edges of (x_i - x_j)^2."""
+    adj = vertex_adjacency(faces, num_vertices)
+    return (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
+
+
+def smooth_modes(faces: np.ndarray, num_vertices: int, num_modes: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``num_modes`` smoothest functions on the mesh's edge graph: the eigenvectors of
+    :func:`graph_laplacian` with the smallest eigenvalues (the graph analogue of manifold harmonics,
+    Vallet & Levy 2008), found by shift-invert Lanczos (``scipy.sparse.linalg.eigsh``).
+
+    They depend on the connectivity only, so a template's are the same for every garment of its
+    category: cached per (faces, V, num_modes), and a cache entry can be given from a file
+    (:func:`remember_smooth_modes`; the templates ship theirs, ``garment.templates``). Returns
+    ``(eigenvalues (M,) ascending, modes (V, M))`` float64, the columns orthonormal (mode 0 is
+    constant on a connected mesh), each with its largest entry positive; M = min(num_modes, V - 1).
+    Raises ``ValueError`` for fewer than 1 mode or 2 vertices."""
+    if num_modes < 1 or num_vertices < 2:
+        raise ValueError("need num_modes >= 1 and at least 2 vertices")
+    key = _modes_key(faces, num_vertices, min(num_modes, num_vertices - 1))
+    if key not in _MODES:
+        _MODES[key] = _compute_smooth_modes(np.ascontiguousarray(faces, dtype=np.int64), num_vertices, key[-1])
+    vals, vecs = _MODES[key]
+    return vals.copy(), vecs.copy()
+
+
+def remember_smooth_modes(faces: np.ndarray, num_vertices: int, eigenvalues: np.ndarray, modes: np.ndarray) -> None:
+    """Cache ``(eigenvalues (M,), modes (V, M))`` as :func:`smooth_modes`' answer for this mesh and M
+    (e.g. read from a file rather than recomputed)."""
+    vals, vecs = np.asarray(eigenvalues, np.float64), np.asarray(modes, np.float64)
+    if vecs.shape != (num_vertices, len(vals)):
+        raise ValueError(f"modes must be ({num_vertices}, {len(vals)}), got {vecs.shape}")
+    _MODES[_modes_key(faces, num_vertices, len(vals))] = (vals, vecs)
+
+
+#: smooth_modes' cache: (sha1 of the int64 faces, shape, V, M) -> (eigenvalues, modes)
+_MODES: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _modes_key(faces: np.ndarray, num_vertices: int, k: int) -> tuple:
+    import hashlib
+
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    return hashlib.sha1(f.tobytes()).hexdigest(), f.shape, int(num_vertices), int(k)
+
+
+def _compute_smooth_modes(faces: np.ndarray, num_vertices: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    from scipy.sparse.linalg import eigsh
+
+    lap = graph_laplacian(faces, num_vertices).tocsc()
+    if k >= num_vertices - 1 or num_vertices < 64:  # small graphs: dense, exact
+        vals, vecs = np.linalg.eigh(lap.toarray())
+    else:
+        # K is positive semi-definite with eigenvalue 0; a shift just below it makes K - sigma I
+        # positive definite for the factorisation and picks the eigenvalues nearest 0
+        vals, vecs = eigsh(lap, k=k, sigma=-1e-2, which="LM", v0=np.ones(num_vertices))
+    order = np.argsort(vals)[:k]
+    vals, vecs = np.maximum(vals[order], 0.0), vecs[:, order]
+    big = vecs[np.abs(vecs).argmax(axis=0), np.arange(vecs.shape[1])]
+    vecs = vecs * np.where(big < 0, -1.0, 1.0)  # a fixed sign per mode: its largest entry positive
+    return vals, vecs
+
+
 def euler_characteristic(faces: np.ndarray, num_vertices: int) -> int:
     return int(num_vertices - len(unique_edges(faces)) + len(faces))

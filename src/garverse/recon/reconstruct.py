@@ -45,7 +45,7 @@ from garverse.core.parallel import map_forked
 from garverse.recon.body_stage import (BodyStageConfig, BodyStageResult, camera_in_original_pixels, process_photo,
                                        resize_mask)
 from garverse.recon.fine import FineConfig, Registrar
-from garverse.recon.silhouette_fit import SilhouetteFitConfig
+from garverse.recon.silhouette_fit import FreeFormConfig, SilhouetteFitConfig
 from garverse.vision.categories import GarmentGuess, guess_categories
 from garverse.vision.parsed_masks import LAYER_ORDER
 
@@ -53,7 +53,7 @@ logger = logging.getLogger(__name__)
 
 #: The silhouette fit of ``garverse reconstruct``: fewer iterations on a coarser raster than the
 #: fit's defaults (100 at <= 192 px, ~7 s a garment on one thread), to keep a photo within seconds.
-RECONSTRUCT_FIT = SilhouetteFitConfig(iterations=40, max_side_px=128)
+RECONSTRUCT_FIT = SilhouetteFitConfig(iterations=40, max_side_px=128, free_form=FreeFormConfig())
 #: Layering order: garments of a lower rank are put on first (worn under the others): trousers,
 #: a skirt, a dress, a top, a coat (``vision.parsed_masks.LAYER_ORDER``).
 LAYER_RANK = {c: i for i, c in enumerate(LAYER_ORDER)}
@@ -247,11 +247,19 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
                        "iou_amodal": [round(fitted.iou_amodal_before, 4), round(fitted.iou_amodal_after, 4)],
                        "translation_m": [round(float(x), 5) for x in fitted.translation_m],
                        "scale": round(float(fitted.scale), 5), "iterations": fitted.num_iterations,
+                       "free_form_rms_m": round(float(fitted.free_form_rms_m), 5),
+                       "visible_fraction": round(float(fitted.visible_fraction), 4),
                        "seconds": round(fitted.seconds, 3)}
             fit_s = time.perf_counter() - t_fit
         posed = resolve_collisions(posed, body_posed, body.faces, faces=faces)
         return g_tpose, posed, faces, tr, coefficients, source, fit, skipped, fit_s, time.perf_counter() - t
 
+    ff = config.silhouette_fit.free_form if config.silhouette_fit is not None else None
+    if ff is not None:  # the free-form fit's smooth modes (shipped), cached here for the forked workers
+        from garverse.garment.templates import template_smooth_modes
+
+        for g in guesses:
+            template_smooth_modes(g.category, ff.num_modes)
     # each garment on its own core (``config.workers`` forked workers), then layered in order
     done = map_forked(coarse_garment, guesses, config.workers)
     garments: list[ReconstructedGarment] = []

@@ -34,6 +34,30 @@ the fit). Per garment vertex x_i, b_i is its nearest posed body vertex (re-found
 and n_i that vertex's outward normal; d_i = (x_i - b_i) . n_i is its height above the skin and
 
     E_body = mean_i relu(m - d_i)^2 / (1 cm)^2,      m = ``body_margin_m``.
+
+**Free-form stage** (``SilhouetteFitConfig.free_form``, beyond the paper; session 12). The PCA space
+of our simulated styles has no slim jeans or leggings, no tucked-in shirt: the fit above stops where
+the space ends (on CCP photos with perfect masks, trousers covered 16 % background of their union
+with the labels, whatever the coefficient prior). A second stage moves the fitted garment by a
+smooth displacement in the image plane,
+
+    X' = X + s_D [(Phi C) B + (Phi h) * N],
+                                   Phi (V, M): the M smoothest modes of the garment's edge graph
+                                   (``geometry.topology.smooth_modes``, scaled to RMS 1),
+                                   C (M, 2), B (2, 3): the image's x and y axes at the garment,
+                                   h (M,), N (V, 3): the fitted garment's vertex normals
+
+(so one unit of a coefficient moves the garment by s_D RMS). The in-plane part moves outlines (a hem
+up, a flare in); the normal part inflates or deflates, so trousers made slimmer at the outline are
+made slimmer in depth too, where the photo cannot see. Minimised:
+
+    E' = w_sil E_sil + w_body E_body + w_smooth sum_k (lambda_k / lambda_M) q_k + w_mag sum_k q_k,
+         q_k = a |c_k|^2 + h_k^2        (a: ``in_plane_cost``)
+
+with lambda_k the modes' eigenvalues: the smoothness term is the graph Dirichlet energy of the
+displacement (sum over edges of |D_i - D_j|^2) in units of the stiffest mode's, the magnitude term
+its mean square in units of s_D^2. Being smooth on the mesh's own graph, a mode moves both sides of
+a trouser leg together without tying one leg to the other. Depth stays where the PCA stage put it.
 """
 
 from __future__ import annotations
@@ -42,6 +66,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field, replace
+from typing import Literal
 
 import numpy as np
 import torch
@@ -71,6 +96,57 @@ class SigmaSchedule:
         if num_iterations <= 1:
             return float(self.end_px)
         return float(self.start_px * (self.end_px / self.start_px) ** (iteration / (num_iterations - 1)))
+
+
+@dataclass(frozen=True)
+class FreeFormConfig:
+    """Settings of the silhouette fit's free-form stage (module docstring)."""
+
+    iterations: int = 30
+    """Adam steps after the PCA stage."""
+    num_modes: int = 48
+    """M, the smooth modes of the displacement."""
+    unit_m: float = 0.02
+    """s_D [m]: one unit of a mode coefficient moves the garment by this much (RMS over vertices)."""
+    learning_rate: float = 0.1
+    """Adam only: the step at the first iteration, in units of s_D; decays geometrically to
+    ``final_learning_rate``."""
+    final_learning_rate: float = 0.01
+    smoothness_weight: float = 0.05
+    """w_smooth, on sum_k (lambda_k / lambda_M) |c_k|^2."""
+    magnitude_weight: float = 0.01
+    """w_mag, on sum_k |c_k|^2 (mean squared displacement / s_D^2)."""
+    sigma_px: float = 0.3
+    """Softness of the silhouette in this stage (fit-raster pixels; it starts from a fitted outline)."""
+    normal_modes: bool = True
+    """Also move along the vertex normals (the h part of the displacement)."""
+    min_visible_fraction: float = 0.3
+    """Skip the stage for a garment whose visible mask is under this fraction of its amodal mask: a
+    top under a coat shows a strip, and fitted free-form to it a top shrank into the body (24 % of
+    its area inside on CCP val photo 0182). Chosen on 24 CCP train photos (docs/silhouette.md): 0.3
+    keeps the IoU of no gate and lowers the area inside the body a little; 0.5 lowers it more but
+    skips trousers under long coats, whose fits the stage improves most."""
+    optimizer: Literal["adam", "lbfgs"] = "lbfgs"
+    """"lbfgs" (strong Wolfe line search, at most ``iterations`` evaluations of E') or "adam"
+    (``learning_rate`` decaying to ``final_learning_rate``). L-BFGS, since the displacement has
+    directions the silhouette does not see (a front moved in the image plane inside the outline):
+    Adam's normalised steps random-walk along them (7.8 mm RMS on a skirt fitted to its own masks,
+    ``tests/test_silhouette.py``), L-BFGS leaves them to the penalties (0.01 mm)."""
+    in_plane_cost: float = 1.0
+    """Factor on the in-plane coefficients' share of both penalties (q_k = a |c_k|^2 + h_k^2): above 1,
+    widths change by deflating (all round) rather than by moving outlines in the image plane."""
+
+    def __post_init__(self) -> None:
+        if self.iterations < 0 or self.num_modes < 1 or self.unit_m <= 0 or self.sigma_px <= 0:
+            raise ValueError("need iterations >= 0, num_modes >= 1, unit_m > 0 and sigma_px > 0")
+        if self.learning_rate <= 0 or self.final_learning_rate <= 0:
+            raise ValueError("learning rates must be > 0")
+        if not 0.0 <= self.min_visible_fraction <= 1.0:
+            raise ValueError("min_visible_fraction must be in [0, 1]")
+        if self.optimizer not in ("adam", "lbfgs"):
+            raise ValueError(f"optimizer must be 'adam' or 'lbfgs', got {self.optimizer!r}")
+        if self.smoothness_weight < 0 or self.magnitude_weight < 0 or self.in_plane_cost <= 0:
+            raise ValueError("need weights >= 0 and in_plane_cost > 0")
 
 
 @dataclass(frozen=True)
@@ -125,6 +201,8 @@ class SilhouetteFitConfig:
     over the garment's vertices of (depth below ``body_margin_m`` / 1 cm)^2."""
     body_margin_m: float = 0.003
     """Clearance [m] from the skin below which E_body starts (the collision push-out's margin)."""
+    free_form: FreeFormConfig | None = None
+    """The free-form stage after the PCA stage (module docstring); None: PCA and placement only."""
 
     def __post_init__(self) -> None:
         if self.iterations < 0 or self.learning_rate <= 0 or self.final_learning_rate <= 0 or self.max_side_px < 1:
@@ -145,9 +223,14 @@ class SilhouetteFitResult:
         iou_visible_before, iou_visible_after: IoU of the garment's hard silhouette (rendered alone,
             camera resolution) with ``mask_visible``, before and after the fit.
         iou_amodal_before, iou_amodal_after: the same with ``mask_amodal``.
-        loss_history: (iterations,) float64 E per iteration (at that iteration's sigma).
-        num_iterations: Adam steps taken.
+        loss_history: (num_iterations,) float64 E per iteration of the PCA stage (at that iteration's
+            sigma), then E' per evaluation of the free-form stage (L-BFGS's line-search trials
+            included).
+        num_iterations: Adam steps of the PCA stage plus evaluations of the free-form stage.
         seconds: wall time of the fit.
+        free_form_rms_m: RMS of the free-form stage's displacement (0 without that stage, or when
+            it was skipped); ``vertices_world`` includes it, ``coefficients`` (the PCA stage's) do not.
+        visible_fraction: visible pixels / amodal pixels of the masks (the free-form stage's gate).
     """
 
     coefficients: np.ndarray
@@ -161,6 +244,8 @@ class SilhouetteFitResult:
     loss_history: np.ndarray
     num_iterations: int
     seconds: float
+    free_form_rms_m: float = 0.0
+    visible_fraction: float = 1.0
 
 
 def posed_pca_basis(mean_rest: np.ndarray, components_rest: np.ndarray, shape_displacement: np.ndarray,
@@ -332,9 +417,86 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
     translation = (t_norm.detach().double().numpy() @ t_basis_np) * config.translation_prior_m
     scale = math.exp(float(s_norm.detach()) * config.log_scale_prior)
     vertices = centre_np + scale * (posed_mean + np.tensordot(alpha, posed_comps, axes=1) - centre_np) + translation
+    iterations, rms = config.iterations, 0.0
+    visible_fraction = float(vis.sum() / max((vis | amo).sum(), 1))
+    if (config.free_form is not None and config.free_form.iterations > 0
+            and visible_fraction >= config.free_form.min_visible_fraction):
+        vertices, ff_history = _free_form_stage(vertices, faces_t, targets, t_basis_np, config, body_term)
+        history = np.concatenate([history, ff_history])
+        iterations += len(ff_history)
+        rms = float(np.sqrt(np.mean(np.sum((vertices - (centre_np + scale * (
+            posed_mean + np.tensordot(alpha, posed_comps, axes=1) - centre_np) + translation)) ** 2, axis=1))))
     iou_vis1, iou_amo1 = hard_ious(vertices)
     seconds = time.perf_counter() - t0
     logger.info("silhouette fit: IoU visible %.3f -> %.3f, amodal %.3f -> %.3f, %d iterations, %.2f s",
-                iou_vis0, iou_vis1, iou_amo0, iou_amo1, config.iterations, seconds)
+                iou_vis0, iou_vis1, iou_amo0, iou_amo1, iterations, seconds)
     return SilhouetteFitResult(alpha, translation, scale, vertices, iou_vis0, iou_vis1, iou_amo0, iou_amo1,
-                               history, config.iterations, seconds)
+                               history, iterations, seconds, rms, visible_fraction)
+
+
+def _free_form_stage(vertices: np.ndarray, faces_t: torch.Tensor, targets: _FitTargets, plane: np.ndarray,
+                     config: SilhouetteFitConfig, body_term) -> tuple[np.ndarray, np.ndarray]:
+    """The free-form stage (module docstring) from the PCA stage's ``vertices`` (V, 3) float64;
+    ``plane`` (2, 3) the image-plane axes. Returns the moved vertices (float64) and E' per step."""
+    from garverse.geometry.topology import smooth_modes
+
+    ff = config.free_form
+    n = len(vertices)
+    lam, phi = smooth_modes(faces_t.numpy(), n, ff.num_modes)
+    dt = torch.float32
+    # RMS 1 per mode, times the unit: (Phi C) B s_D is in metres
+    phi_t = torch.as_tensor(phi * math.sqrt(n) * ff.unit_m, dtype=dt)
+    stiff = torch.as_tensor(lam / max(lam[-1], 1e-12), dtype=dt)
+    plane_t = torch.as_tensor(plane, dtype=dt)
+    x0 = torch.as_tensor(vertices, dtype=dt)
+    c = torch.zeros((phi.shape[1], 3 if ff.normal_modes else 2), dtype=dt, requires_grad=True)
+    normals = np.zeros_like(vertices)
+    if ff.normal_modes:
+        from garverse.geometry.normals import vertex_normals
+
+        normals = vertex_normals(vertices, faces_t.numpy())
+    normals_t = torch.as_tensor(normals, dtype=dt)
+
+    def displacement(c_: torch.Tensor) -> torch.Tensor:
+        modes = phi_t @ c_  # (V, 3): in-plane x, y and the normal offset
+        d = modes[:, :2] @ plane_t
+        return d + modes[:, 2:3] * normals_t if ff.normal_modes else d
+
+    cost = torch.tensor([ff.in_plane_cost, ff.in_plane_cost, 1.0][:c.shape[1]], dtype=dt)
+    history: list[float] = []
+
+    def energy() -> torch.Tensor:
+        x = x0 + displacement(c)
+        sil = soft_silhouette(x, faces_t, targets.camera, targets.size, ff.sigma_px, edges=config.edges,
+                              aggregation=config.aggregation, cutoff_sigmas=config.cutoff_sigmas)
+        sq = (c * c * cost).sum(1)
+        loss = (config.silhouette_weight * soft_iou_loss(sil, targets.visible, targets.outside)
+                + ff.smoothness_weight * (stiff * sq).sum() + ff.magnitude_weight * sq.sum())
+        if body_term is not None:
+            loss = loss + config.body_weight * body_term(x)
+        history.append(float(loss.detach()))
+        return loss
+
+    if ff.optimizer == "lbfgs":
+        opt = torch.optim.LBFGS([c], lr=1.0, max_iter=ff.iterations, max_eval=ff.iterations, history_size=10,
+                                line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
+
+        def closure():
+            opt.zero_grad()
+            loss = energy()
+            loss.backward()
+            return loss
+        opt.step(closure)
+    else:
+        opt = torch.optim.Adam([c], lr=ff.learning_rate)
+        decay = (ff.final_learning_rate / ff.learning_rate) ** (1.0 / max(ff.iterations - 1, 1))
+        sched = torch.optim.lr_scheduler.ExponentialLR(opt, decay)
+        for _ in range(ff.iterations):
+            opt.zero_grad()
+            energy().backward()
+            opt.step()
+            sched.step()
+    history = np.asarray(history)
+    modes = (phi * math.sqrt(n) * ff.unit_m) @ c.detach().double().numpy()
+    disp = modes[:, :2] @ plane + (modes[:, 2:3] * normals if ff.normal_modes else 0.0)
+    return vertices + disp, history
