@@ -126,11 +126,11 @@ def test_shipped_smooth_modes_match_a_fresh_computation(category):
     """The shipped ``<category>_modes.npz`` (float16 modes) against ``_compute_smooth_modes`` of the
     template's faces: same eigenvalues, and the same subspace for the first 40 modes (the last few
     may mix with the next, unshipped ones where eigenvalues are close)."""
-    from garverse.garment.templates import SHIPPED_MODES, assets_dir, template_smooth_modes
+    from garverse.garment.templates import SHIPPED_MODES, _read_shipped_modes, template_smooth_modes
     from garverse.geometry.topology import _compute_smooth_modes
 
     t = get_template(category)
-    assert (assets_dir() / f"{category}_modes.npz").is_file()
+    assert _read_shipped_modes(category, SHIPPED_MODES)  # the file is there, for these faces
     vals, modes = template_smooth_modes(category)
     fresh_vals, fresh = _compute_smooth_modes(np.asarray(t.mesh.faces, np.int64), t.mesh.num_vertices, SHIPPED_MODES)
     np.testing.assert_allclose(vals, fresh_vals, rtol=1e-6, atol=1e-9)

@@ -138,7 +138,7 @@ def save_template_modes(category: str, directory: Path | None = None, num_modes:
     ``<category>_modes.npz``: eigenvalues float64, modes float16 (0.8 MB a template; they only span
     the fit's displacement, so 3 significant digits are plenty), and the sha1 of the faces they
     belong to. Computing them takes 0.2-0.5 s a template; reading them, milliseconds."""
-    from garverse.geometry.topology import _modes_key, smooth_modes
+    from garverse.geometry.topology import faces_digest, smooth_modes
 
     t = get_template(category)
     vals, vecs = smooth_modes(t.mesh.faces, t.mesh.num_vertices, num_modes)
@@ -146,7 +146,7 @@ def save_template_modes(category: str, directory: Path | None = None, num_modes:
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, eigenvalues=vals, modes=vecs.astype(np.float16),
-                                faces_sha1=np.array(_modes_key(t.mesh.faces, t.mesh.num_vertices, 0)[0]))
+                                faces_sha1=np.array(faces_digest(t.mesh.faces)))
     return path
 
 
@@ -154,18 +154,29 @@ def template_smooth_modes(category: str, num_modes: int = SHIPPED_MODES) -> tupl
     """``geometry.topology.smooth_modes`` of the category's template, read from its shipped
     ``<category>_modes.npz`` when that file has ``num_modes`` modes of these very faces (and put in
     that function's cache, so later calls with the template's faces find them), computed otherwise."""
-    from garverse.geometry.topology import _modes_key, remember_smooth_modes, smooth_modes
+    from garverse.geometry.topology import smooth_modes
 
     t = get_template(category)
-    path = assets_dir() / f"{t.category}_modes.npz"
-    if path.is_file():
-        with np.load(path) as data:
-            same = (str(data["faces_sha1"]) == _modes_key(t.mesh.faces, t.mesh.num_vertices, 0)[0]
-                    and data["modes"].shape == (t.mesh.num_vertices, num_modes))
-            if same:
-                remember_smooth_modes(t.mesh.faces, t.mesh.num_vertices, data["eigenvalues"],
-                                      data["modes"].astype(np.float64))
+    _read_shipped_modes(t.category, num_modes)
     return smooth_modes(t.mesh.faces, t.mesh.num_vertices, num_modes)
+
+
+@functools.lru_cache(maxsize=None)
+def _read_shipped_modes(category: str, num_modes: int) -> bool:
+    """Put the shipped modes of ``category`` into ``smooth_modes``' cache, once; False when there
+    is no file, or it belongs to other faces or another number of modes."""
+    from garverse.geometry.topology import faces_digest, remember_smooth_modes
+
+    t = get_template(category)
+    path = assets_dir() / f"{category}_modes.npz"
+    if not path.is_file():
+        return False
+    with np.load(path) as data:
+        if str(data["faces_sha1"]) != faces_digest(t.mesh.faces) or data["modes"].shape != (t.mesh.num_vertices,
+                                                                                            num_modes):
+            return False
+        remember_smooth_modes(t.mesh.faces, t.mesh.num_vertices, data["eigenvalues"], data["modes"].astype(np.float64))
+    return True
 
 
 def template_metadata(category: str) -> dict:

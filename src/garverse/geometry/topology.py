@@ -270,11 +270,15 @@ def remember_smooth_modes(faces: np.ndarray, num_vertices: int, eigenvalues: np.
 _MODES: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
 
-def _modes_key(faces: np.ndarray, num_vertices: int, k: int) -> tuple:
+def faces_digest(faces: np.ndarray) -> str:
+    """sha1 (hex) of the faces as contiguous int64: identifies a connectivity."""
     import hashlib
 
-    f = np.ascontiguousarray(faces, dtype=np.int64)
-    return hashlib.sha1(f.tobytes()).hexdigest(), f.shape, int(num_vertices), int(k)
+    return hashlib.sha1(np.ascontiguousarray(faces, dtype=np.int64).tobytes()).hexdigest()
+
+
+def _modes_key(faces: np.ndarray, num_vertices: int, k: int) -> tuple:
+    return faces_digest(faces), np.shape(faces), int(num_vertices), int(k)
 
 
 def _compute_smooth_modes(faces: np.ndarray, num_vertices: int, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -103,7 +103,7 @@ class FreeFormConfig:
     """Settings of the silhouette fit's free-form stage (module docstring)."""
 
     iterations: int = 30
-    """Adam steps after the PCA stage."""
+    """Evaluations of E' (L-BFGS) or steps (Adam) after the PCA stage."""
     num_modes: int = 48
     """M, the smooth modes of the displacement."""
     unit_m: float = 0.02
