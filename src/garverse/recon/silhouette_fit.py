@@ -421,11 +421,11 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
     visible_fraction = float(vis.sum() / max((vis | amo).sum(), 1))
     if (config.free_form is not None and config.free_form.iterations > 0
             and visible_fraction >= config.free_form.min_visible_fraction):
-        vertices, ff_history = _free_form_stage(vertices, faces_t, targets, t_basis_np, config, body_term)
+        pca_vertices = vertices
+        vertices, ff_history = _free_form_stage(pca_vertices, faces_t, targets, t_basis_np, config, body_term)
         history = np.concatenate([history, ff_history])
         iterations += len(ff_history)
-        rms = float(np.sqrt(np.mean(np.sum((vertices - (centre_np + scale * (
-            posed_mean + np.tensordot(alpha, posed_comps, axes=1) - centre_np) + translation)) ** 2, axis=1))))
+        rms = float(np.sqrt(np.mean(np.sum((vertices - pca_vertices) ** 2, axis=1))))
     iou_vis1, iou_amo1 = hard_ious(vertices)
     seconds = time.perf_counter() - t0
     logger.info("silhouette fit: IoU visible %.3f -> %.3f, amodal %.3f -> %.3f, %d iterations, %.2f s",
@@ -445,7 +445,8 @@ def _free_form_stage(vertices: np.ndarray, faces_t: torch.Tensor, targets: _FitT
     lam, phi = smooth_modes(faces_t.numpy(), n, ff.num_modes)
     dt = torch.float32
     # RMS 1 per mode, times the unit: (Phi C) B s_D is in metres
-    phi_t = torch.as_tensor(phi * math.sqrt(n) * ff.unit_m, dtype=dt)
+    phi_m = phi * math.sqrt(n) * ff.unit_m
+    phi_t = torch.as_tensor(phi_m, dtype=dt)
     stiff = torch.as_tensor(lam / max(lam[-1], 1e-12), dtype=dt)
     plane_t = torch.as_tensor(plane, dtype=dt)
     x0 = torch.as_tensor(vertices, dtype=dt)
@@ -497,6 +498,6 @@ def _free_form_stage(vertices: np.ndarray, faces_t: torch.Tensor, targets: _FitT
             opt.step()
             sched.step()
     history = np.asarray(history)
-    modes = (phi * math.sqrt(n) * ff.unit_m) @ c.detach().double().numpy()
+    modes = phi_m @ c.detach().double().numpy()
     disp = modes[:, :2] @ plane + (modes[:, 2:3] * normals if ff.normal_modes else 0.0)
     return vertices + disp, history
