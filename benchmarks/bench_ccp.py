@@ -55,6 +55,9 @@ def main() -> None:
     ap.add_argument("--garment-masks", default="parser", choices=("parser", "grabcut", "labels"))
     ap.add_argument("--level", choices=("coarse", "fine"), default="coarse")
     ap.add_argument("--registration", choices=("full", "quick", "refine"), default=None)
+    ap.add_argument("--parser-model", default=None,
+                    help="garment parser checkpoint for every photo (default: the shipped choice, "
+                         "recon.body_stage.choose_parser)")
     ap.add_argument("--body-weight", type=float, default=None,
                     help="the silhouette fit's w_body (default: the shipped config's; 0: no body term)")
     args = ap.parse_args()
@@ -82,7 +85,8 @@ def main() -> None:
     if args.garment_masks == "labels":
         _install_label_oracle(oracle)
     cfg = dataclasses.replace(cfg, body=dataclasses.replace(
-        cfg.body, garment_masks="parser" if args.garment_masks == "labels" else args.garment_masks))
+        cfg.body, garment_masks="parser" if args.garment_masks == "labels" else args.garment_masks,
+        parser_model=args.parser_model))
     if args.no_fit:
         cfg = dataclasses.replace(cfg, silhouette_fit=None)
     else:

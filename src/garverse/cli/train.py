@@ -10,7 +10,7 @@ import shlex
 #: spelled here so that building the parser does not import torch).
 COARSE_PRESET_NAMES = ("smoke", "ship")
 #: Presets of ``garverse train parser`` (``garverse.train.parser.PARSER_PRESETS``).
-PARSER_PRESET_NAMES = ("smoke", "ship")
+PARSER_PRESET_NAMES = ("smoke", "ship", "scratch")
 #: Presets of ``garverse train normals`` (``garverse.train.normals.NORMAL_PRESETS``).
 NORMAL_PRESET_NAMES = ("smoke", "ship")
 #: Presets of ``garverse train boundary`` (``garverse.train.boundary.BOUNDARY_PRESETS``).
@@ -32,7 +32,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "the garment parser on the train split of real labelled photos (the CCP copy, shared/data/ccp) "
                    "and validate it on its val split", "garment_parser.safetensors",
                    "CCP directory (images/, labels/, labels.json, split.json)", PARSER_PRESET_NAMES,
-                   "smoke: a few steps of a tiny network on a few photos (checks); ship: the shipped parser",
+                   "smoke: a few steps of a tiny network on a few photos (checks); ship: the shipped parser "
+                   "(with the pose network's body-part maps); scratch: the same network from the photos alone",
                    run_parser)
     g.add_argument("--synthetic", default=None,
                    help="also train on the render views of this synthesis's train split (garverse synth --out)")
@@ -41,6 +42,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--cut-head-augment", action="store_true",
                    help="also train on photos cut off at the shoulders and with the face hidden "
                         "(garverse.train.parser.CUT_AND_HIDDEN)")
+    g.add_argument("--pose-features", action="store_true",
+                   help="add the MediaPipe pose network's body-part maps to the parser's encoder "
+                        "(garverse.vision.pose_features; ParserConfig.pose_features)")
     _add_model(models, "normals", "the garment normal estimator: image crop -> front and back garment normal maps",
                "the garment normal estimator on the train split of a synthesis's render views and validate it on "
                "the test split", "normal_estimator.safetensors",
@@ -94,6 +98,8 @@ def _command(args: argparse.Namespace) -> str:
             words += [flag, str(value)]
     if getattr(args, "cut_head_augment", False):
         words.append("--cut-head-augment")
+    if getattr(args, "pose_features", False):
+        words.append("--pose-features")
     return shlex.join(words + (["--resume"] if args.resume else []))
 
 
@@ -145,7 +151,10 @@ def run_parser(args: argparse.Namespace) -> int:
     if args.cut_head_augment:
         presets = {k: dataclasses.replace(v, augment=dataclasses.replace(
             v.augment, cut_head_prob=CUT_AND_HIDDEN.cut_head_prob, hide_face_prob=CUT_AND_HIDDEN.hide_face_prob))
-            for k, v in PARSER_PRESETS.items()}
+            for k, v in presets.items()}
+    if args.pose_features:
+        presets = {k: dataclasses.replace(v, model=dataclasses.replace(v.model, pose_features=True))
+                   for k, v in presets.items()}
     return _run(args, presets, train_parser, synthetic=args.synthetic, init=args.init)
 
 

@@ -154,17 +154,26 @@ class ParserTrainConfig:
             raise ValueError("class_weight_power and dice_weight must be >= 0")
 
 
-#: The shipped run's loop: 6,000 steps of 8 crops (about 59 epochs of CCP train; ~0.9 s a step on
-#: one thread of this project's 2-core machines, so ~1.5 h); docs/training.md.
+#: The from-scratch run's loop (preset ``scratch``, the parser shipped in sessions 7-12): 6,000 steps
+#: of 8 crops (about 59 epochs of CCP train; ~0.9 s a step on one thread of this project's 2-core
+#: machines, so ~1.5 h); docs/training.md.
 PARSER_SHIP_LOOP = dataclasses.replace(BASE, steps=6000, batch_size=8, learning_rate=2e-3, weight_decay=1e-5,
                                        log_every=50, val_every=1000, checkpoint_every=500,
                                        schedule=LrSchedule("cosine", warmup_steps=300, final_factor=0.02))
-#: Presets: ``smoke`` (a few steps of a tiny network on a few photos: tests) and ``ship``.
+#: The shipped parser's loop (preset ``ship``, with the pose network's maps): 3,000 steps, ~1.3 s a
+#: step (the pose network runs on every crop), so ~1.1 h; docs/parser.md, session 13.
+PARSER_POSE_LOOP = dataclasses.replace(PARSER_SHIP_LOOP, steps=3000)
+_SHIP_NET = ParserConfig(widths=(16, 24, 48, 96, 160), decoder_width=64)
+#: Presets: ``smoke`` (a few steps of a tiny network on a few photos: tests), ``ship`` (the shipped
+#: parser: the network with the pose network's body-part maps, ``vision.pose_features``) and
+#: ``scratch`` (the same network without them, from the photos alone: the parser of sessions 7-12,
+#: which the shipped cut-head parser was fine-tuned from).
 PARSER_PRESETS: dict[str, ParserTrainConfig] = {
     "smoke": ParserTrainConfig(train=SMOKE, model=ParserConfig(64, 64, widths=(8, 8, 8, 8, 8), blocks=(1, 1, 1, 1),
                                                                expansion=2, decoder_width=8),
                                limit_train=6, limit_val=3),
-    "ship": ParserTrainConfig(model=ParserConfig(widths=(16, 24, 48, 96, 160), decoder_width=64)),
+    "ship": ParserTrainConfig(train=PARSER_POSE_LOOP, model=dataclasses.replace(_SHIP_NET, pose_features=True)),
+    "scratch": ParserTrainConfig(model=_SHIP_NET),
 }
 
 
@@ -317,10 +326,23 @@ class ParserDataset(torch.utils.data.Dataset):
             frame = (cx - hw, cy - hh, cx + hw, cy + hh)
             rot = rng.uniform(-aug.rotation_deg, aug.rotation_deg)
             mirror = bool(rng.random() < aug.mirror_prob)
-            img, lab = frame_sample(rgb, labels, frame, out_hw, rot, mirror)
+        if self.model.pose_features:
+            # the square about the frame (the pose network's view), augmented as a whole; the
+            # parser's crop is its central columns (vision.pose_features)
+            from garverse.vision.pose_features import pose_maps, square_frame
+
+            h, w = out_hw
+            img, lab = frame_sample(rgb, labels, square_frame(frame), (h, h), rot, mirror)
+            if aug.enabled:
+                img = _photometric(img, aug, rng)
+            maps = pose_maps(img)
+            off = (h - w) // 2
+            img, lab = np.ascontiguousarray(img[:, off:off + w]), np.ascontiguousarray(lab[:, off:off + w])
+            return {"image": normalise_rgb(img), "labels": torch.from_numpy(lab.astype(np.int64)),
+                    **{f"pose_{k}": torch.from_numpy(v) for k, v in maps.items()}}
+        img, lab = frame_sample(rgb, labels, frame, out_hw, rot, mirror)
+        if aug.enabled:
             img = _photometric(img, aug, rng)
-        else:
-            img, lab = frame_sample(rgb, self.labels[i], frame, out_hw)
         return {"image": normalise_rgb(img), "labels": torch.from_numpy(lab.astype(np.int64))}
 
 
@@ -383,10 +405,17 @@ def class_weights(labels: Sequence[np.ndarray], power: float) -> torch.Tensor:
     return torch.tensor((np.median(freq) / freq) ** power, dtype=torch.float32)
 
 
+def pose_inputs(batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor] | None:
+    """The pose maps of a batch (``pose_<key>`` entries of :class:`ParserDataset` samples), or None."""
+    pose = {k[5:]: v for k, v in batch.items() if k.startswith("pose_")}
+    return pose or None
+
+
 def parser_loss(model: GarmentParser, batch: Mapping[str, torch.Tensor], weights: torch.Tensor,
                 dice_weight: float) -> torch.Tensor:
     """Weighted cross-entropy + ``dice_weight`` x (1 - mean soft Dice of the batch's classes)."""
-    logits = model(batch["image"])
+    pose = pose_inputs(batch)
+    logits = model(batch["image"]) if pose is None else model(batch["image"], pose)
     target = batch["labels"]
     ce = F.cross_entropy(logits, target, weight=weights.to(logits), ignore_index=IGNORE_LABEL)
     if dice_weight == 0:
@@ -429,7 +458,8 @@ def parser_metrics(model: GarmentParser, dataset: ParserDataset, batch_size: int
     for start in range(0, len(dataset), batch_size):
         samples = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
         x = torch.stack([s["image"] for s in samples])
-        pred = model(x).argmax(1).numpy()
+        pose = pose_inputs({k: torch.stack([s[k] for s in samples]) for k in samples[0] if k.startswith("pose_")})
+        pred = (model(x) if pose is None else model(x, pose)).argmax(1).numpy()
         for p, s in zip(pred, samples):
             conf += confusion(p, s["labels"].numpy())
     return iou_from_confusion(conf)

@@ -69,6 +69,9 @@ class ParserConfig:
     coord_channels: bool = True
     """Append the normalised (x, y) pixel coordinates to the RGB input."""
     num_classes: int = len(PARSER_CLASSES)
+    pose_features: bool = False
+    """Add the pose network's body-part maps (``vision.pose_features``) to the encoder's stages at
+    strides 4, 8 and 16 (each through a learned 1x1 convolution). Needs a portrait input."""
 
     def __post_init__(self) -> None:
         if len(self.widths) != len(self.blocks) + 1:
@@ -77,6 +80,9 @@ class ParserConfig:
             raise ValueError("input_height and input_width must be multiples of 32")
         if self.num_classes != len(PARSER_CLASSES):
             raise ValueError(f"num_classes must be {len(PARSER_CLASSES)} (PARSER_CLASSES)")
+        if self.pose_features and (self.input_height < self.input_width or len(self.widths) < 4):
+            raise ValueError("pose_features needs a portrait input (input_height >= input_width) and "
+                             "stages at strides 4, 8 and 16")
 
 
 def _conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1, groups: int = 1, dilation: int = 1,
@@ -130,7 +136,8 @@ class MobileUNet(nn.Module):
                                    for _ in w[1:-1]])
         self.head = nn.Conv2d(d, out_channels, 1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, extra: Sequence[torch.Tensor | None] | None = None) -> torch.Tensor:
+        """``extra[i]``, when given, is added to the output of encoder stage i (stride 2^(i + 2))."""
         if self.coord_channels:
             b, _, h, w_ = x.shape
             ys = torch.linspace(-1, 1, h, dtype=x.dtype, device=x.device).view(1, 1, h, 1).expand(b, 1, h, w_)
@@ -138,8 +145,10 @@ class MobileUNet(nn.Module):
             x = torch.cat([x, xs, ys], 1)
         feats = []
         y = self.stem(x)
-        for stage in self.stages:
+        for i, stage in enumerate(self.stages):
             y = stage(y)
+            if extra is not None and i < len(extra) and extra[i] is not None:
+                y = y + extra[i]
             feats.append(y)
         feats[-1] = self.context(feats[-1])
         y = self.lateral[-1](feats[-1])
@@ -149,13 +158,43 @@ class MobileUNet(nn.Module):
         return F.interpolate(self.head(y), size=x.shape[-2:], mode="bilinear", align_corners=False)
 
 
+#: Pose map key -> encoder stage it is added to (``vision.pose_features.POSE_MAPS``).
+POSE_STAGE = {"s4": 0, "s8": 1, "s16": 2}
+
+
 class GarmentParser(MobileUNet):
-    """(B, 3, H, W) normalised RGB -> (B, num_classes, H, W) logits (module docstring)."""
+    """(B, 3, H, W) normalised RGB [+ pose maps] -> (B, num_classes, H, W) logits (module docstring).
+
+    With ``config.pose_features`` the forward pass also takes ``pose``: the pose network's maps of
+    the square crop whose central columns the input is (``vision.pose_features``), a dict of
+    (B, C, n, n) tensors; each is resampled to the square at its stride, its central columns kept
+    (those of the input), projected to the stage's width and added to the stage's output.
+    """
 
     def __init__(self, config: ParserConfig = ParserConfig()):
         super().__init__(3, config.num_classes, config.widths, config.blocks, config.expansion,
                          config.decoder_width, config.coord_channels)
         self.config = config
+        if config.pose_features:
+            from garverse.vision.pose_features import POSE_MAPS
+
+            self.pose_proj = nn.ModuleDict({k: _conv_bn(POSE_MAPS[k][0], config.widths[s + 1], 1, act=False)
+                                            for k, s in POSE_STAGE.items()})
+
+    def forward(self, x: torch.Tensor, pose: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        if not self.config.pose_features:
+            return super().forward(x)
+        if pose is None:
+            raise ValueError("this parser was trained with pose features: pass pose=pose maps")
+        from garverse.vision.pose_features import POSE_MAP_STRIDE
+
+        h, w = x.shape[-2:]
+        extra: list[torch.Tensor | None] = [None] * len(self.stages)
+        for k, s in POSE_STAGE.items():
+            side, off = h // POSE_MAP_STRIDE[k], (h - w) // 2 // POSE_MAP_STRIDE[k]
+            m = F.interpolate(pose[k].to(x), size=(side, side), mode="bilinear", align_corners=False)
+            extra[s] = self.pose_proj[k](m[..., off:off + w // POSE_MAP_STRIDE[k]])
+        return super().forward(x, extra)
 
 
 def normalise_rgb(rgb: np.ndarray) -> torch.Tensor:
@@ -239,14 +278,27 @@ def parse_frame(parser: LoadedParser, rgb: np.ndarray, frame: Sequence[float], m
 
     cfg = parser.config
     out_hw = (cfg.input_height, cfg.input_width)
-    crop = cv2.warpAffine(np.ascontiguousarray(rgb), crop_affine(frame, out_hw), (out_hw[1], out_hw[0]),
-                          flags=cv2.INTER_AREA if (frame[3] - frame[1]) > 2 * out_hw[0] else cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=PAD_RGB)
+    flags = cv2.INTER_AREA if (frame[3] - frame[1]) > 2 * out_hw[0] else cv2.INTER_LINEAR
+    pose = None
+    if cfg.pose_features:
+        from garverse.vision.pose_features import pose_maps, square_frame
+
+        sq_hw = (cfg.input_height, cfg.input_height)
+        square = cv2.warpAffine(np.ascontiguousarray(rgb), crop_affine(square_frame(frame), sq_hw),
+                                (sq_hw[1], sq_hw[0]), flags=flags, borderMode=cv2.BORDER_CONSTANT,
+                                borderValue=PAD_RGB)
+        off = (cfg.input_height - cfg.input_width) // 2
+        crop = np.ascontiguousarray(square[:, off:off + cfg.input_width])
+        maps = [pose_maps(square)] + ([pose_maps(np.ascontiguousarray(square[:, ::-1]))] if mirror_average else [])
+        pose = {k: torch.from_numpy(np.stack([m[k] for m in maps])) for k in maps[0]}
+    else:
+        crop = cv2.warpAffine(np.ascontiguousarray(rgb), crop_affine(frame, out_hw), (out_hw[1], out_hw[0]),
+                              flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=PAD_RGB)
     x = normalise_rgb(crop)[None]
     if mirror_average:
         x = torch.cat([x, x.flip(-1)])
     with torch.no_grad():
-        p = parser.model(x.to(next(parser.model.parameters()).device)).softmax(1).cpu()
+        p = parser.model(x.to(next(parser.model.parameters()).device), pose).softmax(1).cpu()
     if mirror_average:
         p = 0.5 * (p[0] + p[1].flip(-1))
     else:
