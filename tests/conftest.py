@@ -97,3 +97,34 @@ def mini_synth_run(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("mini_synth")
     return root, run_synth(mini_synth_config(), root)
+
+
+def ccp_copy(root, n_train=4, n_val=2, size=(48, 32)):
+    """A tiny CCP-like directory (``shared/data/ccp``'s layout and label ids) of random photos with
+    fixed label maps, for the parser's data, training and CLI tests."""
+    import json
+
+    from PIL import Image
+
+    names = {0: "null", 2: "bag", 5: "blouse", 6: "bodysuit", 13: "coat", 14: "dress", 19: "hair", 25: "jeans",
+             39: "shoes", 41: "skin", 42: "skirt"}
+    meta = {str(k): v for k, v in names.items()}
+    meta["garverse_categories"] = {"top": [5], "coat": [13], "pant": [25], "skirt": [42], "dress": [14],
+                                   "unclear": [6], "non_garment": [2, 19, 39, 41], "background": [0]}
+    (root / "images").mkdir(parents=True)
+    (root / "labels").mkdir()
+    rng = np.random.default_rng(0)
+    ids = [f"{i:04d}" for i in range(1, n_train + n_val + 1)]
+    h, w = size
+    for pid in ids:
+        lab = np.zeros((h, w), np.uint8)
+        lab[4:8, 12:20] = 19
+        lab[8:24, 8:24] = 5
+        lab[24:42, 10:22] = 25
+        lab[42:46, 10:22] = 39
+        lab[30:34, 2:6] = 6
+        Image.fromarray(lab).save(root / "labels" / f"{pid}.png")
+        Image.fromarray(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)).save(root / "images" / f"{pid}.jpg")
+    (root / "labels.json").write_text(json.dumps(meta))
+    (root / "split.json").write_text(json.dumps({"train": ids[:n_train], "val": ids[n_train:]}))
+    return root

@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import ccp_copy
+
 from garverse.vision.parser import (GARMENT_CLASSES, IGNORE_LABEL, PARSER_CLASSES, GarmentParser, ParserConfig,
                                     crop_affine, person_frame, probabilities_to_image)
 
@@ -76,38 +78,10 @@ def test_probabilities_back_to_the_image():
     assert back[:, inside].sum(0) == pytest.approx(np.ones(inside.sum()), abs=1e-5)
 
 
-def _fake_ccp(root, n_train=4, n_val=2, size=(48, 32)):
-    """A tiny CCP-like directory: label ids of the real dataset's convention on random photos."""
-    from PIL import Image
-
-    names = {0: "null", 2: "bag", 5: "blouse", 6: "bodysuit", 13: "coat", 14: "dress", 19: "hair", 25: "jeans",
-             39: "shoes", 41: "skin", 42: "skirt"}
-    meta = {str(k): v for k, v in names.items()}
-    meta["garverse_categories"] = {"top": [5], "coat": [13], "pant": [25], "skirt": [42], "dress": [14],
-                                   "unclear": [6], "non_garment": [2, 19, 39, 41], "background": [0]}
-    (root / "images").mkdir(parents=True)
-    (root / "labels").mkdir()
-    rng = np.random.default_rng(0)
-    ids = [f"{i:04d}" for i in range(1, n_train + n_val + 1)]
-    h, w = size
-    for pid in ids:
-        lab = np.zeros((h, w), np.uint8)
-        lab[4:8, 12:20] = 19
-        lab[8:24, 8:24] = 5
-        lab[24:42, 10:22] = 25
-        lab[42:46, 10:22] = 39
-        lab[30:34, 2:6] = 6
-        Image.fromarray(lab).save(root / "labels" / f"{pid}.png")
-        Image.fromarray(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)).save(root / "images" / f"{pid}.jpg")
-    (root / "labels.json").write_text(json.dumps(meta))
-    (root / "split.json").write_text(json.dumps({"train": ids[:n_train], "val": ids[n_train:]}))
-    return root
-
-
 def test_ccp_label_mapping(tmp_path):
     from garverse.train.parser import ccp_class_lut, read_ccp
 
-    lut = ccp_class_lut(read_ccp(_fake_ccp(tmp_path / "ccp")))
+    lut = ccp_class_lut(read_ccp(ccp_copy(tmp_path / "ccp")))
     expect = {0: "background", 2: "other", 5: "top", 13: "coat", 14: "dress", 19: "hair", 25: "pant",
               39: "footwear", 41: "skin", 42: "skirt"}
     for lid, cls in expect.items():
@@ -125,7 +99,7 @@ def test_ccp_reader_names_bad_input(tmp_path):
 def test_dataset_augmentation_is_seeded(tmp_path):
     from garverse.train.parser import ParserAugment, ParserDataset, load_ccp_split, read_ccp
 
-    imgs, labs = load_ccp_split(read_ccp(_fake_ccp(tmp_path / "ccp")), "train")
+    imgs, labs = load_ccp_split(read_ccp(ccp_copy(tmp_path / "ccp")), "train")
     ds = ParserDataset(imgs, labs, SMALL, ParserAugment(), seed=3)
     a, b = ds[1], ds[1]
     assert torch.equal(a["image"], b["image"]) and torch.equal(a["labels"], b["labels"])
@@ -247,7 +221,7 @@ def test_train_parser_smoke_cli(tmp_path):
     pickle and parses a photo; a second run in the same directory is refused."""
     from garverse.vision.parser import load_parser, parse_frame
 
-    data = _fake_ccp(tmp_path / "ccp", n_train=6, n_val=3)
+    data = ccp_copy(tmp_path / "ccp", n_train=6, n_val=3)
     cmd = [sys.executable, "-m", "garverse", "train", "parser", "--data", str(data), "--out", str(tmp_path / "run"),
            "--preset", "smoke", "--no-progress"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

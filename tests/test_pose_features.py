@@ -86,11 +86,11 @@ def test_parser_reads_only_the_maps_of_its_own_columns():
 def test_dataset_crop_is_the_squares_middle(tmp_path):
     """Oracle: without augmentation a pose-feature sample's image and labels are those of the plain
     parser's framing (the square's central columns are the portrait crop)."""
-    from test_parser import _fake_ccp
+    from conftest import ccp_copy
 
     from garverse.train.parser import ParserAugment, ParserDataset, load_ccp_split, read_ccp
 
-    imgs, labs = load_ccp_split(read_ccp(_fake_ccp(tmp_path / "ccp")), "train")
+    imgs, labs = load_ccp_split(read_ccp(ccp_copy(tmp_path / "ccp")), "train")
     off = ParserAugment(enabled=False)
     plain = ParserDataset(imgs, labs, dataclasses.replace(PORTRAIT, pose_features=False), off)[0]
     pose = ParserDataset(imgs, labs, PORTRAIT, off)[0]
@@ -108,11 +108,11 @@ def test_dataset_crop_is_the_squares_middle(tmp_path):
 def test_train_and_parse_with_pose_features(tmp_path):
     """``garverse train parser --pose-features`` trains (smoke), records the flag in its command and
     config, and the checkpoint parses a photo (mirror-averaged) into probabilities."""
-    from test_parser import _fake_ccp
+    from conftest import ccp_copy
 
     from garverse.vision.parser import load_parser, parse_frame
 
-    data = _fake_ccp(tmp_path / "ccp", n_train=6, n_val=3)
+    data = ccp_copy(tmp_path / "ccp", n_train=6, n_val=3)
     cmd = [sys.executable, "-m", "garverse", "train", "parser", "--data", str(data), "--out", str(tmp_path / "run"),
            "--preset", "smoke", "--pose-features", "--no-progress"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

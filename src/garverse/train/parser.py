@@ -329,15 +329,15 @@ class ParserDataset(torch.utils.data.Dataset):
         if self.model.pose_features:
             # the square about the frame (the pose network's view), augmented as a whole; the
             # parser's crop is its central columns (vision.pose_features)
-            from garverse.vision.pose_features import pose_maps, square_frame
+            from garverse.vision.pose_features import central_columns, pose_maps, square_frame
 
             h, w = out_hw
             img, lab = frame_sample(rgb, labels, square_frame(frame), (h, h), rot, mirror)
             if aug.enabled:
                 img = _photometric(img, aug, rng)
             maps = pose_maps(img)
-            off = (h - w) // 2
-            img, lab = np.ascontiguousarray(img[:, off:off + w]), np.ascontiguousarray(lab[:, off:off + w])
+            cols = central_columns(h, w)
+            img, lab = np.ascontiguousarray(img[:, cols]), np.ascontiguousarray(lab[:, cols])
             return {"image": normalise_rgb(img), "labels": torch.from_numpy(lab.astype(np.int64)),
                     **{f"pose_{k}": torch.from_numpy(v) for k, v in maps.items()}}
         img, lab = frame_sample(rgb, labels, frame, out_hw, rot, mirror)
@@ -405,17 +405,17 @@ def class_weights(labels: Sequence[np.ndarray], power: float) -> torch.Tensor:
     return torch.tensor((np.median(freq) / freq) ** power, dtype=torch.float32)
 
 
-def pose_inputs(batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor] | None:
-    """The pose maps of a batch (``pose_<key>`` entries of :class:`ParserDataset` samples), or None."""
+def parser_logits(model: GarmentParser, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    """The model's logits of a collated batch, with its pose maps (the ``pose_<key>`` entries of
+    :class:`ParserDataset` samples) when it has them."""
     pose = {k[5:]: v for k, v in batch.items() if k.startswith("pose_")}
-    return pose or None
+    return model(batch["image"], pose) if pose else model(batch["image"])
 
 
 def parser_loss(model: GarmentParser, batch: Mapping[str, torch.Tensor], weights: torch.Tensor,
                 dice_weight: float) -> torch.Tensor:
     """Weighted cross-entropy + ``dice_weight`` x (1 - mean soft Dice of the batch's classes)."""
-    pose = pose_inputs(batch)
-    logits = model(batch["image"]) if pose is None else model(batch["image"], pose)
+    logits = parser_logits(model, batch)
     target = batch["labels"]
     ce = F.cross_entropy(logits, target, weight=weights.to(logits), ignore_index=IGNORE_LABEL)
     if dice_weight == 0:
@@ -454,14 +454,14 @@ def iou_from_confusion(conf: np.ndarray) -> dict[str, float]:
 
 def parser_metrics(model: GarmentParser, dataset: ParserDataset, batch_size: int = 16) -> dict[str, float]:
     """IoUs (:func:`iou_from_confusion`) over ``dataset`` at the network's resolution."""
+    from torch.utils.data import default_collate
+
     conf = np.zeros((len(PARSER_CLASSES),) * 2, np.int64)
     for start in range(0, len(dataset), batch_size):
-        samples = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
-        x = torch.stack([s["image"] for s in samples])
-        pose = pose_inputs({k: torch.stack([s[k] for s in samples]) for k in samples[0] if k.startswith("pose_")})
-        pred = (model(x) if pose is None else model(x, pose)).argmax(1).numpy()
-        for p, s in zip(pred, samples):
-            conf += confusion(p, s["labels"].numpy())
+        batch = default_collate([dataset[i] for i in range(start, min(start + batch_size, len(dataset)))])
+        pred = parser_logits(model, batch).argmax(1).numpy()
+        for p, lab in zip(pred, batch["labels"].numpy()):
+            conf += confusion(p, lab)
     return iou_from_confusion(conf)
 
 

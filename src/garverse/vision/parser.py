@@ -158,8 +158,9 @@ class MobileUNet(nn.Module):
         return F.interpolate(self.head(y), size=x.shape[-2:], mode="bilinear", align_corners=False)
 
 
-#: Pose map key -> encoder stage it is added to (``vision.pose_features.POSE_MAPS``).
-POSE_STAGE = {"s4": 0, "s8": 1, "s16": 2}
+def _stage_of_stride(stride: int) -> int:
+    """The encoder stage whose output is at ``stride`` (stage i: stride 2^(i + 2))."""
+    return stride.bit_length() - 3
 
 
 class GarmentParser(MobileUNet):
@@ -176,24 +177,24 @@ class GarmentParser(MobileUNet):
                          config.decoder_width, config.coord_channels)
         self.config = config
         if config.pose_features:
-            from garverse.vision.pose_features import POSE_MAPS
+            from garverse.vision.pose_features import POSE_MAP_STRIDE, POSE_MAPS
 
-            self.pose_proj = nn.ModuleDict({k: _conv_bn(POSE_MAPS[k][0], config.widths[s + 1], 1, act=False)
-                                            for k, s in POSE_STAGE.items()})
+            self.pose_proj = nn.ModuleDict({
+                k: _conv_bn(POSE_MAPS[k][0], config.widths[_stage_of_stride(stride) + 1], 1, act=False)
+                for k, stride in POSE_MAP_STRIDE.items()})
 
     def forward(self, x: torch.Tensor, pose: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
         if not self.config.pose_features:
             return super().forward(x)
         if pose is None:
             raise ValueError("this parser was trained with pose features: pass pose=pose maps")
-        from garverse.vision.pose_features import POSE_MAP_STRIDE
+        from garverse.vision.pose_features import POSE_MAP_STRIDE, central_columns
 
         h, w = x.shape[-2:]
         extra: list[torch.Tensor | None] = [None] * len(self.stages)
-        for k, s in POSE_STAGE.items():
-            side, off = h // POSE_MAP_STRIDE[k], (h - w) // 2 // POSE_MAP_STRIDE[k]
-            m = F.interpolate(pose[k].to(x), size=(side, side), mode="bilinear", align_corners=False)
-            extra[s] = self.pose_proj[k](m[..., off:off + w // POSE_MAP_STRIDE[k]])
+        for k, stride in POSE_MAP_STRIDE.items():
+            m = F.interpolate(pose[k].to(x), size=(h // stride, h // stride), mode="bilinear", align_corners=False)
+            extra[_stage_of_stride(stride)] = self.pose_proj[k](m[..., central_columns(h, w, stride)])
         return super().forward(x, extra)
 
 
@@ -281,14 +282,13 @@ def parse_frame(parser: LoadedParser, rgb: np.ndarray, frame: Sequence[float], m
     flags = cv2.INTER_AREA if (frame[3] - frame[1]) > 2 * out_hw[0] else cv2.INTER_LINEAR
     pose = None
     if cfg.pose_features:
-        from garverse.vision.pose_features import pose_maps, square_frame
+        from garverse.vision.pose_features import central_columns, pose_maps, square_frame
 
         sq_hw = (cfg.input_height, cfg.input_height)
         square = cv2.warpAffine(np.ascontiguousarray(rgb), crop_affine(square_frame(frame), sq_hw),
                                 (sq_hw[1], sq_hw[0]), flags=flags, borderMode=cv2.BORDER_CONSTANT,
                                 borderValue=PAD_RGB)
-        off = (cfg.input_height - cfg.input_width) // 2
-        crop = np.ascontiguousarray(square[:, off:off + cfg.input_width])
+        crop = np.ascontiguousarray(square[:, central_columns(cfg.input_height, cfg.input_width)])
         maps = [pose_maps(square)] + ([pose_maps(np.ascontiguousarray(square[:, ::-1]))] if mirror_average else [])
         pose = {k: torch.from_numpy(np.stack([m[k] for m in maps])) for k in maps[0]}
     else:

@@ -42,9 +42,12 @@ POSE_TENSORS: dict[str, tuple[tuple[str, tuple[int, int, int]], ...]] = {
     "s8": (("model_1/model/add_10/add", (32, 32, 48)),),
     "s16": (("model_1/model/add_9/add", (16, 16, 48)),),
 }
-#: Channels and side (cells across the square) of each map.
-POSE_MAPS: dict[str, tuple[int, int]] = {"s4": (88, 64), "s8": (48, 32), "s16": (48, 16)}
-#: Stride of each map relative to the parser's input (the square is the parser's height).
+#: Channels and side (cells across the square) of each map: its tensors' channels together, at the
+#: side of the first (a larger one is average-pooled to it, :func:`pose_maps`).
+POSE_MAPS: dict[str, tuple[int, int]] = {k: (sum(shape[2] for _, shape in ts), ts[0][1][0])
+                                         for k, ts in POSE_TENSORS.items()}
+#: Stride of each map relative to the parser's input (the square is the parser's height): the
+#: encoder stage it joins (``vision.parser.GarmentParser``).
 POSE_MAP_STRIDE: dict[str, int] = {"s4": 4, "s8": 8, "s16": 16}
 
 _lock = threading.Lock()
@@ -90,6 +93,13 @@ def square_frame(frame: Sequence[float]) -> tuple[float, float, float, float]:
         raise ValueError("pose features need a portrait (or square) frame")
     cx, half = (x0 + x1) / 2.0, (y1 - y0) / 2.0
     return cx - half, y0, cx + half, y1
+
+
+def central_columns(height: int, width: int, stride: int = 1) -> slice:
+    """The columns, at ``stride``, of a ``height`` x ``height`` square that a portrait ``width``
+    wide about the same centre covers (the parser's crop of the pose network's square)."""
+    off = (height - width) // 2 // stride
+    return slice(off, off + width // stride)
 
 
 def pose_maps(square_rgb: np.ndarray) -> dict[str, np.ndarray]:
