@@ -4,7 +4,11 @@ and whether its category matches the labels.
 
     .venv/bin/python benchmarks/bench_ccp.py [--limit 90] [--out /tmp/garverse_bench_ccp] [--no-fit]
         [--level coarse|fine] [--registration full|quick|refine] [--body-weight W] [--split val|train]
-        [--no-free-form]
+        [--no-free-form] [--body-deep-weight W] [--layering sheet|vertex] [--no-covered-hidden]
+        [--no-shown-under]
+
+The last four are session 14's settings of the fit and the layering (docs/silhouette.md, "The
+layer order"), to compare each with what came before.
 
 ``--level coarse`` (default) measures the coarse garments, ``fine`` the fine level's (the shipped
 fine networks, registered with ``register.curve_targets.register_to_curves``): the same files, so
@@ -60,6 +64,16 @@ def main() -> None:
                          "recon.body_stage.choose_parser)")
     ap.add_argument("--body-weight", type=float, default=None,
                     help="the silhouette fit's w_body (default: the shipped config's; 0: no body term)")
+    ap.add_argument("--body-deep-weight", type=float, default=None,
+                    help="the silhouette fit's w_deep (default: the shipped config's; 0: off)")
+    ap.add_argument("--layering", choices=("sheet", "vertex"), default=None,
+                    help="how outer garments are laid over inner ones (default: the shipped config's)")
+    ap.add_argument("--no-shown-under", action="store_true",
+                    help="the silhouette fit lets a garment cover where garments worn under it are seen, "
+                         "when its amodal mask has them (as before session 14)")
+    ap.add_argument("--no-covered-hidden", action="store_true",
+                    help="the silhouette fit counts pixels of garments worn over a garment as outside it "
+                         "unless its amodal mask has them (as before session 14)")
     args = ap.parse_args()
     from garverse.core.compute import configure_threads
 
@@ -79,6 +93,8 @@ def main() -> None:
     cats = {c: np.asarray(v) for c, v in meta["garverse_categories"].items()}
     val = json.loads((CCP / "split.json").read_text())[args.split][:args.limit]
     cfg = dataclasses.replace(ReconstructConfig(), level=args.level)
+    if args.layering:
+        cfg = dataclasses.replace(cfg, layering=args.layering)
     if args.registration:
         cfg = dataclasses.replace(cfg, fine=dataclasses.replace(cfg.fine, registration=args.registration))
     oracle = {"labels": None}
@@ -90,6 +106,14 @@ def main() -> None:
     if args.no_fit:
         cfg = dataclasses.replace(cfg, silhouette_fit=None)
     else:
+        if args.no_shown_under:
+            cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit,
+                                                                              shown_under_outside=False))
+        if args.no_covered_hidden:
+            cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit, covered_hidden=False))
+        if args.body_deep_weight is not None:
+            cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit,
+                                                                              body_deep_weight=args.body_deep_weight))
         if args.body_weight is not None:
             cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit,
                                                                               body_weight=args.body_weight))

@@ -64,17 +64,68 @@ def test_coat_and_dress_from_the_forearms():
     assert guess_categories(_masks(full=coat), uv, vis_no_arms)[0].confidence == 0.5  # unseen: a guess
 
 
-def test_layer_over_moves_only_what_is_under_the_inner_garment():
-    from garverse.garment.posing import layer_over
+def test_occlusion_masks_follow_the_layer_order():
+    from garverse.recon.reconstruct import occlusion_masks
+    from garverse.vision.categories import GarmentGuess
+    from garverse.vision.masks import GarmentMasks
+    from garverse.vision.parsed_masks import ParsedGarment
 
-    # inner: a square sheet in z = 0, normal +z; outer points above, below and far away
-    inner_v = np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]])
-    inner_f = np.array([[0, 1, 2], [0, 2, 3]])
-    pts = np.array([[0.1, 0.2, -0.01], [0.3, 0.0, 0.002], [0.0, 0.0, 0.03], [0.0, 0.0, -0.2]])
-    out = layer_over(pts, inner_v, inner_f, margin=0.004, reach=0.05)
-    np.testing.assert_allclose(out[0], [0.1, 0.2, 0.004], atol=1e-12)
-    np.testing.assert_allclose(out[1], [0.3, 0.0, 0.004], atol=1e-12)
-    np.testing.assert_array_equal(out[2:], pts[2:])  # already outside / beyond reach
+    def m(*cols):
+        out = np.zeros((2, 6), bool)
+        out[:, list(cols)] = True
+        return out
+
+    empty = m()
+    parsed = (ParsedGarment("pant", 0.9, m(0), m(0, 1), {}), ParsedGarment("top", 0.9, m(1, 2), m(1, 2, 3), {}),
+              ParsedGarment("coat", 0.8, m(3, 4), m(2, 3, 4, 5), {}))
+    masks = GarmentMasks(*([empty] * 6), layout="upper+lower", source="parser", garments=parsed)
+    g = {c: GarmentGuess(c, r, 0.9, {}, "parser") for c, r in (("pant", "lower"), ("top", "upper"), ("coat", "upper"))}
+    guesses = list(g.values())
+    covered, under = occlusion_masks(masks, guesses, g["top"])
+    # the coat's pixels, seen (3, 4) or hidden (2, 5), less those where the top is seen (2)
+    np.testing.assert_array_equal(covered, m(3, 4, 5))
+    np.testing.assert_array_equal(under, m(0))                       # the trousers, seen under the top
+    covered, under = occlusion_masks(masks, guesses, g["pant"])
+    np.testing.assert_array_equal(covered, m(1, 2, 3, 4, 5))          # top and coat
+    assert under is None
+    covered, under = occlusion_masks(masks, guesses, g["coat"])
+    assert covered is None                                           # nothing over a coat
+    np.testing.assert_array_equal(under, m(0, 1, 2))                 # trousers and top seen
+    assert occlusion_masks(masks, [g["top"]], g["top"]) == (None, None)
+
+
+def _grid_sheet(n, spacing, height):
+    ij = np.stack(np.meshgrid(np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 2)
+    xy = (ij - (n - 1) / 2) * spacing
+    v = np.column_stack([xy, height(xy)])
+    k = np.arange(n * n).reshape(n, n)
+    a, b, c, d = k[:-1, :-1].ravel(), k[1:, :-1].ravel(), k[1:, 1:].ravel(), k[:-1, 1:].ravel()
+    return v, np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+
+
+def test_layer_over_with_faces_moves_the_outer_garment_as_a_sheet():
+    """An outer sheet 5 mm above an inner one that has a 2 cm bump: per vertex, the vertices over
+    the bump jump onto it and their neighbours stay; with the outer's faces the push spreads to
+    the neighbours (a lower Dirichlet energy of the displacement), nothing is left under the inner
+    sheet, and far vertices stay put."""
+    from garverse.garment.posing import layer_over
+    from garverse.geometry.topology import unique_edges
+
+    bump = lambda xy: 0.02 * np.clip(1 - np.linalg.norm(xy, axis=1) / 0.03, 0, None)  # noqa: E731
+    inner_v, inner_f = _grid_sheet(61, 0.005, bump)
+    outer_v, outer_f = _grid_sheet(31, 0.01, lambda xy: np.full(len(xy), 0.005))
+    per_vertex = layer_over(outer_v, inner_v, inner_f, margin=0.004, reach=0.05)
+    sheet = layer_over(outer_v, inner_v, inner_f, margin=0.004, reach=0.05, outer_faces=outer_f)
+    e = unique_edges(outer_f)
+    energy = lambda x: float((np.diff((x - outer_v)[e], axis=1) ** 2).sum())  # noqa: E731  (Dirichlet)
+    assert energy(sheet) < 0.85 * energy(per_vertex)  # measured 0.73
+    # nothing under the inner sheet: each outer vertex at least the margin above the bump below it
+    assert np.all(sheet[:, 2] >= bump(sheet[:, :2]) + 0.004 - 1e-9 - 0.004 * (bump(sheet[:, :2]) > 0))
+    assert np.all(sheet[:, 2] >= per_vertex[:, 2] - 0.004)
+    far = np.linalg.norm(outer_v[:, :2], axis=1) > 0.12
+    assert np.abs(sheet[far] - outer_v[far]).max() < 1e-3
+    np.testing.assert_array_equal(layer_over(outer_v + [0, 0, 0.1], inner_v, inner_f, 0.004, 0.05, outer_f),
+                                  outer_v + [0, 0, 0.1])  # nothing under: unchanged
 
 
 def test_skinned_glb_reproduces_our_lbs(body, tmp_path):

@@ -332,6 +332,53 @@ def test_fit_targets_average_blocks_and_ignore_padding():
     assert hard_silhouette(v, np.array([[0, 1, 2]]), tg.camera, tg.size).tolist() == [[True, False]]
 
 
+def test_fit_targets_follow_the_layer_order():
+    cam = _pinhole(10.0, 4, 1)                          # 4 x 1 image, factor 1
+    visible = np.array([[True, False, False, False]])
+    amodal = visible.copy()
+    covered = np.array([[False, True, True, False]])    # a coat seen over pixels 1 and 2
+    tg = _fit_targets(cam, visible, amodal, max_side_px=4, mask_covered=covered)
+    np.testing.assert_allclose(tg.outside.numpy(), [[0.0, 0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(tg.visible.numpy(), [[1.0, 0.0, 0.0, 0.0]])
+    no_cover = _fit_targets(cam, visible, amodal, max_side_px=4)
+    np.testing.assert_allclose(no_cover.outside.numpy(), [[0.0, 1.0, 1.0, 1.0]])
+    # a garment worn under it is seen at pixel 2, inside its amodal mask: outside it after all
+    wide = np.ones((1, 4), bool)
+    under = np.array([[True, False, True, False]])                   # pixel 0 is its own: stays visible
+    tg = _fit_targets(cam, visible, wide, max_side_px=4, mask_shown_under=under)
+    np.testing.assert_allclose(tg.outside.numpy(), [[0.0, 0.0, 1.0, 0.0]])
+    np.testing.assert_allclose(tg.visible.numpy(), [[1.0, 0.0, 0.0, 0.0]])
+
+
+def test_fit_under_a_covering_garment_keeps_what_it_hides(garment):
+    """A garment whose amodal mask lacks a part that an outer garment hides (a top's sleeves
+    under a coat's): counted as outside, that part is shrunk away; hidden under the cover, the
+    fit leaves the initial garment's coverage there (the visible part is what it matches)."""
+    g = garment
+    initial = g["posed"](g["alpha_true"], np.zeros(3))
+    full = hard_silhouette(initial, g["faces"], g["camera"])
+    rows = np.flatnonzero(full.any(axis=1))
+    cut = rows[0] + (rows[-1] - rows[0]) // 2           # the lower half is under the cover
+    visible = full.copy()
+    visible[cut:] = False
+    covered = np.zeros_like(full)
+    covered[cut:] = True
+    cfg = SilhouetteFitConfig(iterations=40)
+    outside = fit_silhouette(g["mean"], g["components"], g["alpha_true"], g["stds"], g["shape_disp"],
+                             g["transforms"], g["faces"], g["camera"], visible, visible, cfg)
+    hidden = fit_silhouette(g["mean"], g["components"], g["alpha_true"], g["stds"], g["shape_disp"],
+                            g["transforms"], g["faces"], g["camera"], visible, visible, cfg, mask_covered=covered)
+    area = lambda v: int(hard_silhouette(v, g["faces"], g["camera"]).sum())  # noqa: E731
+    lower = lambda v: int(hard_silhouette(v, g["faces"], g["camera"])[cut:].sum())  # noqa: E731
+    assert lower(hidden.vertices_world) > 0.8 * lower(initial)
+    assert lower(outside.vertices_world) < lower(hidden.vertices_world)
+    assert area(hidden.vertices_world) > area(outside.vertices_world)
+    off = fit_silhouette(g["mean"], g["components"], g["alpha_true"], g["stds"], g["shape_disp"], g["transforms"],
+                         g["faces"], g["camera"], visible, visible, replace(cfg, covered_hidden=False),
+                         mask_covered=covered)
+    np.testing.assert_allclose(off.vertices_world, outside.vertices_world, atol=1e-9)
+
+
 def test_soft_iou_loss_ignores_hidden_pixels():
     s = torch.tensor([[1.0, 1.0, 0.0, 0.5]])
     visible = torch.tensor([[1.0, 0.0, 0.0, 0.0]])
@@ -442,6 +489,38 @@ def test_fit_with_the_body_keeps_the_garment_out_of_it(garment):
     assert inside(alone.vertices_world) > 0.02         # without the body its waist sinks in (4 %)
     assert inside(worn.vertices_world) < 0.005
     assert worn.iou_visible_after > 0.8                # measured 0.85 (alone 0.95: the body costs IoU)
+
+
+def test_deep_body_term_stops_the_deep_sinking(garment):
+    """Masks of the skirt shrunk to 70 %, a body (cylinder) 2 cm wider than its waist: fitted
+    without a body term the skirt sinks centimetres into it; E_deep alone (w_body 0) lifts what is deeper than D, and with D
+    beyond the deepest point it changes nothing."""
+    trimesh = pytest.importorskip("trimesh")
+    g = garment
+    posed = g["posed"](g["alpha_true"])
+    c = posed.mean(axis=0)
+    mask = hard_silhouette(c + 0.7 * (posed - c), g["faces"], g["camera"])
+    body = trimesh.creation.cylinder(radius=0.175, segment=(np.array([0, 0, 0.35]), np.array([0, 0, 0.95])),
+                                     sections=64)
+    bv, bf = np.asarray(body.vertices), np.asarray(body.faces)
+
+    def depths(vertices):
+        r = np.linalg.norm(vertices[:, :2], axis=1)
+        within = (vertices[:, 2] > 0.36) & (vertices[:, 2] < 0.94)
+        return np.where(within, np.maximum(0.175 - r, 0.0), 0.0)
+
+    def fit(**kw):
+        cfg = SilhouetteFitConfig(body_weight=0.0, **kw)
+        return fit_silhouette(g["mean"], g["components"], g["alpha_true"], g["stds"], g["shape_disp"],
+                              g["transforms"], g["faces"], g["camera"], mask, mask, cfg, bv, bf).vertices_world
+
+    alone = fit(body_deep_weight=0.0)
+    deep = fit(body_deep_weight=3.0, body_deep_m=0.01)
+    assert depths(alone).max() > 0.025                  # measured 31 mm, a quarter deeper than 1 cm
+    assert (depths(deep) > 0.012).mean() < 0.02         # measured none (max 9.5 mm)
+    assert depths(deep).max() > 0.003                   # the shallow contact is E_body's, not E_deep's
+    unreached = fit(body_deep_weight=3.0, body_deep_m=depths(alone).max() + 0.05)
+    np.testing.assert_allclose(unreached, alone, atol=1e-6)
 
 
 def test_free_form_stage_fits_what_the_pca_cannot(garment):

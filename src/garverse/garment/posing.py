@@ -95,24 +95,20 @@ def resolve_collisions(vertices: np.ndarray, body_vertices: np.ndarray, body_fac
 LAYER_MARGIN_M = 0.004
 
 
-def layer_over(outer_vertices: np.ndarray, inner_vertices: np.ndarray, inner_faces: np.ndarray,
-               margin: float = LAYER_MARGIN_M, reach: float = 0.05) -> np.ndarray:
-    """Lay an outer garment over an inner one (coat over top, top over trousers).
+#: Layering with the outer garment's faces: weight of a pushed vertex's own push against the
+#: smoothness of the displacement along its edges (:func:`layer_over`).
+LAYER_PUSH_WEIGHT = 10.0
+#: ... and of a vertex not pushed staying where it is: the displacement spreads over about
+#: 1 / sqrt(this) edges (3 edges, ~1-2 cm each on the templates) around the pushed ones.
+LAYER_STAY_WEIGHT = 0.1
 
-    An open garment has no inside for a winding number, so the side is the closest inner face's:
-    a point p within ``reach`` of the inner surface, whose closest inner point c has
-    ``(p - c) . n_c < margin`` (n_c that face's outward normal), is moved to ``c + margin n_c``.
-    Points farther than ``reach`` (across the body, e.g. a sleeve beside the trousers) are left.
 
-    Args:
-        outer_vertices: (N, 3) posed outer garment, world metres.
-        inner_vertices: (M, 3), inner_faces: (F, 3) posed inner garment (outward winding).
-    Returns:
-        (N, 3) float64 outer garment vertices.
-    """
+def _push_over(outer: np.ndarray, inner_vertices: np.ndarray, inner_faces: np.ndarray, margin: float,
+               reach: float) -> np.ndarray:
+    """The per-vertex rule of :func:`layer_over` (its first paragraph)."""
     import igl
 
-    out = np.array(outer_vertices, dtype=np.float64, copy=True)
+    out = np.array(outer, dtype=np.float64, copy=True)
     v = np.ascontiguousarray(inner_vertices, dtype=np.float64)
     f = np.ascontiguousarray(inner_faces, dtype=np.int64)
     d2, face_idx, closest = igl.point_mesh_squared_distance(out, v, f)
@@ -123,3 +119,50 @@ def layer_over(outer_vertices: np.ndarray, inner_vertices: np.ndarray, inner_fac
     move = (np.sqrt(np.asarray(d2)) < reach) & (side < margin)
     out[move] = closest[move] + margin * n[move]
     return out
+
+
+def layer_over(outer_vertices: np.ndarray, inner_vertices: np.ndarray, inner_faces: np.ndarray,
+               margin: float = LAYER_MARGIN_M, reach: float = 0.05,
+               outer_faces: np.ndarray | None = None) -> np.ndarray:
+    """Lay an outer garment over an inner one (coat over top, top over trousers).
+
+    An open garment has no inside for a winding number, so the side is the closest inner face's:
+    a point p within ``reach`` of the inner surface, whose closest inner point c has
+    ``(p - c) . n_c < margin`` (n_c that face's outward normal), is moved to ``c + margin n_c``.
+    Points farther than ``reach`` (across the body, e.g. a sleeve beside the trousers) are left.
+
+    With ``outer_faces``, the outer garment moves as a sheet: the pushes d_i of that rule become
+    targets of a smooth displacement D, the minimiser of
+
+        sum_edges |D_i - D_j|^2 + sum_i w_i |D_i - d_i|^2,
+        w_i = LAYER_PUSH_WEIGHT where i was pushed, LAYER_STAY_WEIGHT (d_i = 0) elsewhere
+
+    (a screened Laplace equation, one sparse solve), and the rule is applied once more to what is
+    still under the inner garment. Vertex by vertex, neighbours whose closest inner points lie on
+    different folds were pushed to different places: a coat over a long dress tore at its front
+    edges, and a top over a dress's neckline stood up in flaps (CCP val 0528, session 14).
+
+    Args:
+        outer_vertices: (N, 3) posed outer garment, world metres.
+        inner_vertices: (M, 3), inner_faces: (F, 3) posed inner garment (outward winding).
+        outer_faces: (G, 3) the outer garment's faces, or None for the per-vertex rule alone.
+    Returns:
+        (N, 3) float64 outer garment vertices.
+    """
+    out = _push_over(outer_vertices, inner_vertices, inner_faces, margin, reach)
+    if outer_faces is None:
+        return out
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from garverse.geometry.topology import graph_laplacian
+
+    start = np.asarray(outer_vertices, dtype=np.float64)
+    d = out - start
+    pushed = np.any(d != 0.0, axis=1)
+    if not pushed.any():
+        return out
+    w = np.where(pushed, LAYER_PUSH_WEIGHT, LAYER_STAY_WEIGHT)
+    solve = spla.factorized((graph_laplacian(np.asarray(outer_faces), len(start)) + sp.diags(w)).tocsc())
+    smooth = np.stack([solve(w * d[:, k]) for k in range(3)], axis=1)
+    return _push_over(start + smooth, inner_vertices, inner_faces, margin, reach)

@@ -409,7 +409,7 @@ def refine_garment(photo_rgb: np.ndarray, masks: tuple[np.ndarray, np.ndarray], 
 WORKER_IMPORTS = ("open3d", "skimage.measure")
 
 
-def refine_person(rec, config: FineConfig, register: Registrar | None, workers: int = 1):
+def refine_person(rec, config: FineConfig, register: Registrar | None, workers: int = 1, layering: str = "vertex"):
     """The fine level of a ``recon.reconstruct.PersonReconstruction`` (its coarse garments): a new
     one whose garments are the fine ones where :func:`refine_garment` succeeded (``level`` "fine",
     ``vertices_coarse`` the coarse garment, ``fine`` the record), collisions with the body resolved
@@ -417,7 +417,8 @@ def refine_person(rec, config: FineConfig, register: Registrar | None, workers: 
     the same weights. A garment that cannot be refined stays coarse with its reason
     (``fine_skipped``); when the models cannot be loaded, every garment stays coarse and
     ``rec.fine_skipped`` says why. ``workers``: processes refining the garments at once
-    (``core.parallel.map_forked``; the layering follows in this process, in order)."""
+    (``core.parallel.map_forked``; the layering follows in this process, in order). ``layering``:
+    "sheet" or "vertex", as ``recon.reconstruct.ReconstructConfig.layering``."""
     import dataclasses
 
     import torch
@@ -462,7 +463,8 @@ def refine_person(rec, config: FineConfig, register: Registrar | None, workers: 
             continue
         posed = resolve_collisions(fine.mesh.vertices, rec.body_vertices_posed, body_faces, faces=g.faces)
         for inner in worn:  # worn over the garments put on before it (their final meshes)
-            posed = layer_over(posed, inner.vertices, inner.faces)
+            posed = layer_over(posed, inner.vertices, inner.faces,
+                               outer_faces=g.faces if layering == "sheet" else None)
         rest = inverse_lbs(torch.as_tensor(posed)[None], torch.as_tensor(g.skin_weights), bone_t)[0].numpy()
         garments.append(dataclasses.replace(g, vertices_posed=posed, vertices_rest=rest, level="fine",
                                             vertices_coarse=g.vertices_posed, fine=fine.record(), fine_skipped=None))

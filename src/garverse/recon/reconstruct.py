@@ -104,6 +104,11 @@ class ReconstructConfig:
     (else the coarse level, with the reason in report.json); ``"coarse"``: stop at the coarse level."""
     fine: FineConfig = field(default_factory=FineConfig)
     """The fine level's models and settings."""
+    layering: Literal["sheet", "vertex"] = "vertex"
+    """How an outer garment is laid over the ones under it (``garment.posing.layer_over``): "vertex"
+    (each vertex on its own) or "sheet" (the pushes spread smoothly over its faces; tried in session
+    14: fewer flaps on three-layer outfits, but 0.003 lower own-category IoU and more area inside
+    the body on CCP train photos, docs/silhouette.md)."""
     workers: int = 2
     """Processes working on a person's garments at once, at both levels (forked,
     ``core.parallel.map_forked``; capped by the CPUs; 1: one after the other in this process; the
@@ -235,7 +240,8 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
             try:
                 fitted = fit_garment_silhouette(g_tpose, coefficients, pca, tr, ctx, mean, bone_t, faces,
                                                 res.fit.camera, *res.masks.for_category(g.category, g.region),
-                                                config.silhouette_fit, body_posed, body.faces)
+                                                config.silhouette_fit, body_posed, body.faces,
+                                                *occlusion_masks(res.masks, guesses, g))
             except ValueError as exc:  # e.g. an empty visible mask: nothing to fit to
                 skipped = str(exc)
             else:
@@ -269,7 +275,8 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
         if fit_s is not None:
             timings[f"fit.{g.category}"] = fit_s
         for inner in posed_so_far:  # worn over the garments put on before it
-            posed = layer_over(posed, inner.vertices, inner.faces)
+            posed = layer_over(posed, inner.vertices, inner.faces,
+                               outer_faces=faces if config.layering == "sheet" else None)
         w = torch.as_tensor(tr.skin_weights)
         rest_v = inverse_lbs(torch.as_tensor(posed)[None], w, bone_t.double()[None])[0].numpy()
         garments.append(ReconstructedGarment(g, g_tpose, posed, rest_v, faces, tr.skin_weights, coefficients, source,
@@ -278,6 +285,29 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
         timings[f"garment.{g.category}"] = seconds + time.perf_counter() - t
     return PersonReconstruction(res, garments, state.vertices_rest[0].double().numpy(), body_posed,
                                 rest["rest_bone_poses"][0].double().numpy(), bone_t.double().numpy(), timings)
+
+
+def occlusion_masks(masks, guesses: list[GarmentGuess], guess: GarmentGuess
+                    ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The layer order's cue for ``guess``'s silhouette fit (``recon.silhouette_fit``): (covered,
+    shown_under), each (H, W) bool or None when empty.
+
+    covered: where the garments worn over it (a higher :data:`LAYER_RANK`: a coat over a top) are,
+    seen or hidden (their amodal masks), less where ``guess`` itself is seen: hidden pixels for the
+    fit (``mask_covered``). shown_under: where the garments worn under it are seen (the top between
+    a coat's open fronts): outside it for the fit (``mask_shown_under``). ``masks``: the person's
+    ``vision.masks.GarmentMasks``."""
+    own = masks.for_category(guess.category, guess.region)[0]
+    covered, under = np.zeros_like(own), np.zeros_like(own)
+    for h in guesses:
+        vis, amodal = masks.for_category(h.category, h.region)
+        if LAYER_RANK[h.category] > LAYER_RANK[guess.category]:
+            covered |= vis | amodal
+        elif LAYER_RANK[h.category] < LAYER_RANK[guess.category]:
+            under |= vis
+    covered &= ~own
+    under &= ~own
+    return (covered if covered.any() else None), (under if under.any() else None)
 
 
 def load_estimator(path: str | os.PathLike):
@@ -314,11 +344,13 @@ def estimate_coarse(estimator, res: BodyStageResult, guess: GarmentGuess) -> tup
 def fit_garment_silhouette(g_tpose: np.ndarray, coefficients: np.ndarray | None, pca, skinning, ctx, mean,
                            bone_transforms, faces, camera, mask_visible: np.ndarray, mask_amodal: np.ndarray,
                            config: SilhouetteFitConfig, body_vertices: np.ndarray | None = None,
-                           body_faces: np.ndarray | None = None):
+                           body_faces: np.ndarray | None = None, mask_covered: np.ndarray | None = None,
+                           mask_shown_under: np.ndarray | None = None):
     """Step 4: the silhouette fit of one posed garment to its visible / amodal masks (``camera``'s
     pixels). With a PCA model (``pca`` = (GarmentPCA, (K,) per-component stds)) its coefficients are
     free, starting from ``coefficients``; without one (None), ``g_tpose`` is the whole model (no
-    components) and only the placement (translation, scale) moves."""
+    components) and only the placement (translation, scale) moves. ``mask_covered``,
+    ``mask_shown_under``: the layer order's cue (:func:`occlusion_masks`)."""
     import torch
 
     from garverse.body.anny_body import blend_transforms
@@ -334,7 +366,8 @@ def fit_garment_silhouette(g_tpose: np.ndarray, coefficients: np.ndarray | None,
         stds = np.zeros(0)
         mean_rest, comps, alpha0 = g_tpose, np.zeros((0, *g_tpose.shape)), np.zeros(0)
     return fit_silhouette(mean_rest, comps, alpha0, stds, shape_disp, blended, faces, camera, mask_visible,
-                          mask_amodal | mask_visible, config, body_vertices, body_faces)
+                          mask_amodal | mask_visible, config, body_vertices, body_faces, mask_covered,
+                          mask_shown_under)
 
 
 # ------------------------------------------------------------------------------------------ output
@@ -511,7 +544,7 @@ def reconstruct_photo(photo: str | os.PathLike, out_dir: str | os.PathLike,
     if config.level == "fine":
         from garverse.recon.fine import refine_person
 
-        rec = refine_person(rec, config.fine, registrar, workers=config.workers)
+        rec = refine_person(rec, config.fine, registrar, workers=config.workers, layering=config.layering)
     return write_person(rec, out_dir, config, photo, t0)
 
 

@@ -15,7 +15,7 @@ The energy, minimised by Adam over z = alpha / sigma_alpha, t / sigma_t and log(
 parameter in units of its prior's std, so one learning rate suits all):
 
     E = w_sil E_sil + w_coef sum_k (alpha_k / sigma_k)^2 + w_place (|t|^2 / sigma_t^2 + log(s)^2 / sigma_s^2)
-        + w_body E_body
+        + w_body E_body + w_deep E_deep
 
 with sigma_k the PCA component's std (singular value / sqrt(N - 1)). E_sil is a soft IoU over the
 pixels whose answer is known, with S the soft silhouette (``render.soft_silhouette``) at the fit
@@ -26,6 +26,13 @@ raster and per fit pixel v = fraction visible, o = fraction outside the amodal m
 i.e. 1 - IoU of S with the visible set, where the union counts S only outside the amodal mask:
 visible pixels should be covered, pixels outside the amodal mask should not be, and hidden pixels
 (amodal but not visible: behind an arm or another garment) count neither way. docs/silhouette.md.
+Where a garment worn over this one is seen (``mask_covered``: a coat over a top), the pixels are
+hidden as well, inside the amodal mask or not: the amodal completion of a top under a coat is
+guessed from the body (its torso, without the sleeves the coat's sleeves hide), and counted as
+outside those pixels crushed the top's sleeves into its torso (CCP val 0528, session 14).
+Conversely, where a garment worn under this one is seen (``mask_shown_under``: the top between a
+coat's open fronts) this one is not, whatever its amodal mask says: the coat's amodal completion
+fills its front, and counted as hidden the top's strip let the coat close over it.
 
 E_body (beyond the paper, when the posed body is given) keeps the garment on the body: the silhouette
 does not see the body, and fitted without it the garment sank into the body where the mask is
@@ -34,6 +41,18 @@ the fit). Per garment vertex x_i, b_i is its nearest posed body vertex (re-found
 and n_i that vertex's outward normal; d_i = (x_i - b_i) . n_i is its height above the skin and
 
     E_body = mean_i relu(m - d_i)^2 / (1 cm)^2,      m = ``body_margin_m``.
+
+A mean over the vertices weighs little a part that sinks deep: a top's sleeves (a fifth of its
+vertices) sank 3-4 cm into the arms on CCP val 0528, deeper than the collision push-out lifts
+(``geometry.collision.push_faces_out_of_body``, 3 cm), which then tore them. E_deep (weight
+``body_deep_weight``) adds a penalty on depth beyond D = ``body_deep_m``, leaving shallow contacts
+to E_body and the push-out:
+
+    E_deep = (1/V) sum_{i inside} relu(-d_i - D)^2 / (1 cm)^2,
+
+the sum over the vertices deeper than D by d_i that are inside the body by its winding number
+(the nearest vertex's normal misjudges points far from the skin: ungated, E_deep pulled skirts and
+dresses away from a hand at the hip and cost them 0.1-0.2 IoU on CCP train photos).
 
 **Free-form stage** (``SilhouetteFitConfig.free_form``, beyond the paper; session 12). The PCA space
 of our simulated styles has no slim jeans or leggings, no tucked-in shirt: the fit above stops where
@@ -51,7 +70,7 @@ smooth displacement in the image plane,
 up, a flare in); the normal part inflates or deflates, so trousers made slimmer at the outline are
 made slimmer in depth too, where the photo cannot see. Minimised:
 
-    E' = w_sil E_sil + w_body E_body + w_smooth sum_k (lambda_k / lambda_M) q_k + w_mag sum_k q_k,
+    E' = w_sil E_sil + w_body E_body + w_deep E_deep + w_smooth sum_k (lambda_k / lambda_M) q_k + w_mag sum_k q_k,
          q_k = a |c_k|^2 + h_k^2        (a: ``in_plane_cost``)
 
 with lambda_k the modes' eigenvalues: the smoothness term is the graph Dirichlet energy of the
@@ -196,11 +215,24 @@ class SilhouetteFitConfig:
     """Where a face's coverage falls off inside it: "contour" edges only, or "all" edges (SoftRas)."""
     cutoff_sigmas: float = CUTOFF_SIGMAS
     """How far past each face's box the soft rasteriser looks, in sigmas."""
+    covered_hidden: bool = True
+    """Count the pixels where garments worn over this one are seen (``mask_covered`` of
+    :func:`fit_silhouette`) as hidden; False: only the amodal mask decides (before session 14)."""
+    shown_under_outside: bool = True
+    """Count the pixels where garments worn under this one are seen (``mask_shown_under`` of
+    :func:`fit_silhouette`) as outside it, even within its amodal mask; False: the amodal mask
+    decides (before session 14)."""
     body_weight: float = 0.1
     """w_body, on E_body (module docstring; only when the fit is given the posed body): the mean
     over the garment's vertices of (depth below ``body_margin_m`` / 1 cm)^2."""
     body_margin_m: float = 0.003
     """Clearance [m] from the skin below which E_body starts (the collision push-out's margin)."""
+    body_deep_weight: float = 0.0
+    """w_deep, on E_deep (module docstring): the mean over the garment's vertices of (depth beyond
+    ``body_deep_m`` / 1 cm)^2. It stops a garment sinking deeper than the collision push-out can
+    lift cleanly, without pressing the shallow contacts E_body weighs (0: off)."""
+    body_deep_m: float = 0.01
+    """Depth [m] below the skin where E_deep starts."""
     free_form: FreeFormConfig | None = None
     """The free-form stage after the PCA stage (module docstring); None: PCA and placement only."""
 
@@ -209,8 +241,8 @@ class SilhouetteFitConfig:
             raise ValueError("need iterations >= 0, learning rates > 0, max_side_px >= 1")
         if self.translation_prior_m <= 0 or self.log_scale_prior <= 0:
             raise ValueError("prior stds must be > 0")
-        if self.body_weight < 0 or self.body_margin_m < 0:
-            raise ValueError("need body_weight >= 0 and body_margin_m >= 0")
+        if self.body_weight < 0 or self.body_margin_m < 0 or self.body_deep_weight < 0 or self.body_deep_m < 0:
+            raise ValueError("need body_weight, body_margin_m, body_deep_weight and body_deep_m >= 0")
 
 
 @dataclass(frozen=True)
@@ -282,8 +314,14 @@ class _FitTargets:
 
 
 def _fit_targets(camera: PerspectiveCamera, mask_visible: np.ndarray, mask_amodal: np.ndarray,
-                 max_side_px: int) -> _FitTargets:
+                 max_side_px: int, mask_covered: np.ndarray | None = None,
+                 mask_shown_under: np.ndarray | None = None) -> _FitTargets:
     """Block-average the masks by the least integer factor f bringing the long side to <= max_side_px.
+
+    ``mask_covered`` (optional, same shape): pixels where a garment worn over this one is seen;
+    they count as hidden (neither visible nor outside) even beyond the amodal mask.
+    ``mask_shown_under`` (optional): pixels where a garment worn under this one is seen; they
+    count as outside (not visible) even within the amodal mask.
 
     The image is padded to whole f x f blocks (the camera's image plane grows to match, so fit
     pixel (i, j) is exactly the block [f i, f (i + 1)) x [f j, f (j + 1))); padding counts as
@@ -295,7 +333,12 @@ def _fit_targets(camera: PerspectiveCamera, mask_visible: np.ndarray, mask_amoda
     vis = np.zeros((hh, ww), np.float32)
     out = np.zeros((hh, ww), np.float32)
     vis[:h, :w] = mask_visible
-    out[:h, :w] = ~(mask_amodal | mask_visible)
+    known_outside = ~(mask_amodal | mask_visible)
+    if mask_covered is not None:
+        known_outside &= ~np.asarray(mask_covered, dtype=bool)
+    if mask_shown_under is not None:
+        known_outside |= np.asarray(mask_shown_under, dtype=bool) & ~mask_visible
+    out[:h, :w] = known_outside
     blocks = lambda m: m.reshape(hh // f, f, ww // f, f).mean(axis=(1, 3))  # noqa: E731
     return _FitTargets(replace(camera, width=ww, height=hh), (hh // f, ww // f),
                        torch.from_numpy(blocks(vis)), torch.from_numpy(blocks(out)))
@@ -311,7 +354,9 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
                    component_stds: np.ndarray, shape_displacement: np.ndarray, blended_transforms: np.ndarray,
                    faces: np.ndarray, camera: PerspectiveCamera, mask_visible: np.ndarray, mask_amodal: np.ndarray,
                    config: SilhouetteFitConfig = SilhouetteFitConfig(), body_vertices: np.ndarray | None = None,
-                   body_faces: np.ndarray | None = None) -> SilhouetteFitResult:
+                   body_faces: np.ndarray | None = None,
+                   mask_covered: np.ndarray | None = None,
+                   mask_shown_under: np.ndarray | None = None) -> SilhouetteFitResult:
     """Fit PCA coefficients, a translation and a scale of a posed garment to its masks (module docstring).
 
     Args:
@@ -328,6 +373,12 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
         config: settings.
         body_vertices, body_faces: the posed body (world metres, outward winding), for E_body;
             None: no body term.
+        mask_covered: same shape, bool, or None: where garments worn over this one are seen
+            (a coat over a top). These pixels are hidden too: the garment may or may not reach
+            under them, whatever its amodal mask says (module docstring).
+        mask_shown_under: same shape, bool, or None: where garments worn under this one are seen
+            (a top between a coat's open fronts). The garment does not cover these pixels,
+            whatever its amodal mask says.
     Returns:
         The fitted garment and its before / after IoUs.
     Raises:
@@ -342,9 +393,13 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
     vis, amo = np.asarray(mask_visible, dtype=bool), np.asarray(mask_amodal, dtype=bool)
     if vis.shape != (camera.height, camera.width) or amo.shape != vis.shape:
         raise ValueError(f"masks must be {(camera.height, camera.width)}, got {vis.shape} and {amo.shape}")
+    for name, m in (("mask_covered", mask_covered), ("mask_shown_under", mask_shown_under)):
+        if m is not None and np.shape(m) != vis.shape:
+            raise ValueError(f"{name} must be {vis.shape}, got {np.shape(m)}")
     if not vis.any():
         raise ValueError("the visible mask is empty: nothing to fit")
-    targets = _fit_targets(camera, vis, amo, config.max_side_px)
+    targets = _fit_targets(camera, vis, amo, config.max_side_px, mask_covered if config.covered_hidden else None,
+                           mask_shown_under if config.shown_under_outside else None)
 
     dt = torch.float32
     p0 = torch.as_tensor(posed_mean, dtype=dt)
@@ -378,19 +433,32 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
 
     iou_vis0, iou_amo0 = hard_ious(initial)
     body_term = None
-    if body_vertices is not None and config.body_weight > 0:
+    if body_vertices is not None and (config.body_weight > 0 or config.body_deep_weight > 0):
         from scipy.spatial import cKDTree
 
         from garverse.geometry.normals import vertex_normals
 
+        from garverse.geometry.collision import inside_mask
+
         bv = np.asarray(body_vertices, dtype=np.float64)
-        body_tree, body_n = cKDTree(bv), vertex_normals(bv, np.asarray(body_faces))
+        body_f = np.asarray(body_faces, dtype=np.int64)
+        body_tree, body_n = cKDTree(bv), vertex_normals(bv, body_f)
         bv_t, bn_t = torch.as_tensor(bv, dtype=dt), torch.as_tensor(body_n, dtype=dt)
 
         def body_term(x: torch.Tensor) -> torch.Tensor:
+            """w_body E_body + w_deep E_deep."""
             near = torch.as_tensor(body_tree.query(x.detach().double().numpy())[1])
             height = ((x - bv_t[near]) * bn_t[near]).sum(-1)
-            return (torch.relu(config.body_margin_m - height) / 0.01).pow(2).mean()
+            e = config.body_weight * (torch.relu(config.body_margin_m - height) / 0.01).pow(2).mean()
+            if config.body_deep_weight > 0:
+                # the nearest vertex's normal misjudges points far from the skin (a skirt beside a
+                # hand): the candidates are checked against the body's winding number
+                cand = torch.nonzero(height.detach() < -config.body_deep_m).ravel()
+                if len(cand):
+                    cand = cand[torch.as_tensor(inside_mask(x.detach()[cand].double().numpy(), bv, body_f))]
+                    e = e + config.body_deep_weight * (
+                        (-height[cand] - config.body_deep_m) / 0.01).pow(2).sum() / len(x)
+            return e
     params = [p for p in (z, t_norm, s_norm) if p.requires_grad]
     opt = torch.optim.Adam(params, lr=config.learning_rate)
     lr_decay = (config.final_learning_rate / config.learning_rate) ** (1.0 / max(config.iterations - 1, 1))
@@ -406,7 +474,7 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
                 + config.coefficient_prior_weight * (z * z).sum()
                 + config.placement_prior_weight * ((t_norm * t_norm).sum() + s_norm * s_norm))
         if body_term is not None:
-            loss = loss + config.body_weight * body_term(x)
+            loss = loss + body_term(x)
         loss.backward()
         opt.step()
         sched.step()
@@ -474,7 +542,7 @@ def _free_form_stage(vertices: np.ndarray, faces_t: torch.Tensor, targets: _FitT
         loss = (config.silhouette_weight * soft_iou_loss(sil, targets.visible, targets.outside)
                 + ff.smoothness_weight * (stiff * sq).sum() + ff.magnitude_weight * sq.sum())
         if body_term is not None:
-            loss = loss + config.body_weight * body_term(x)
+            loss = loss + body_term(x)
         history.append(float(loss.detach()))
         return loss
 
