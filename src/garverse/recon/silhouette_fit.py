@@ -26,8 +26,8 @@ raster and per fit pixel v = fraction visible, o = fraction outside the amodal m
 i.e. 1 - IoU of S with the visible set, where the union counts S only outside the amodal mask:
 visible pixels should be covered, pixels outside the amodal mask should not be, and hidden pixels
 (amodal but not visible: behind an arm or another garment) count neither way. docs/silhouette.md.
-Where a garment worn over this one is seen (``mask_covered``: a coat over a top), the pixels are
-hidden as well, inside the amodal mask or not: the amodal completion of a top under a coat is
+Where a garment worn over this one is (``mask_covered``: a coat over a top, seen or hidden), the
+pixels are hidden as well, inside the amodal mask or not: the amodal completion of a top under a coat is
 guessed from the body (its torso, without the sleeves the coat's sleeves hide), and counted as
 outside those pixels crushed the top's sleeves into its torso (CCP val 0528, session 14).
 Conversely, where a garment worn under this one is seen (``mask_shown_under``: the top between a
@@ -45,14 +45,15 @@ and n_i that vertex's outward normal; d_i = (x_i - b_i) . n_i is its height abov
 A mean over the vertices weighs little a part that sinks deep: a top's sleeves (a fifth of its
 vertices) sank 3-4 cm into the arms on CCP val 0528, deeper than the collision push-out lifts
 (``geometry.collision.push_faces_out_of_body``, 3 cm), which then tore them. E_deep (weight
-``body_deep_weight``) adds a penalty on depth beyond D = ``body_deep_m``, leaving shallow contacts
-to E_body and the push-out:
+``body_deep_weight``; off by default) adds a penalty on depth beyond D = ``body_deep_m``, leaving
+shallow contacts to E_body and the push-out:
 
     E_deep = (1/V) sum_{i inside} relu(-d_i - D)^2 / (1 cm)^2,
 
-the sum over the vertices deeper than D by d_i that are inside the body by its winding number
-(the nearest vertex's normal misjudges points far from the skin: ungated, E_deep pulled skirts and
-dresses away from a hand at the hip and cost them 0.1-0.2 IoU on CCP train photos).
+the sum over the vertices deeper than D by d_i that the body's winding number also puts inside
+(the nearest vertex's normal can misjudge points far from the skin). It keeps tops' sleeves out
+of the arms, but on CCP train photos it cost skirts, dresses and long coats 0.1-0.2 IoU where the
+fitted body is wider than the person, gated or not (docs/silhouette.md), so it is off.
 
 **Free-form stage** (``SilhouetteFitConfig.free_form``, beyond the paper; session 12). The PCA space
 of our simulated styles has no slim jeans or leggings, no tucked-in shirt: the fit above stops where
@@ -216,8 +217,8 @@ class SilhouetteFitConfig:
     cutoff_sigmas: float = CUTOFF_SIGMAS
     """How far past each face's box the soft rasteriser looks, in sigmas."""
     covered_hidden: bool = True
-    """Count the pixels where garments worn over this one are seen (``mask_covered`` of
-    :func:`fit_silhouette`) as hidden; False: only the amodal mask decides (before session 14)."""
+    """Count the pixels where garments worn over this one are, seen or hidden (``mask_covered`` of
+    :func:`fit_silhouette`), as hidden; False: only the amodal mask decides (before session 14)."""
     shown_under_outside: bool = True
     """Count the pixels where garments worn under this one are seen (``mask_shown_under`` of
     :func:`fit_silhouette`) as outside it, even within its amodal mask; False: the amodal mask
@@ -373,8 +374,8 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
         config: settings.
         body_vertices, body_faces: the posed body (world metres, outward winding), for E_body;
             None: no body term.
-        mask_covered: same shape, bool, or None: where garments worn over this one are seen
-            (a coat over a top). These pixels are hidden too: the garment may or may not reach
+        mask_covered: same shape, bool, or None: where garments worn over this one are, seen or
+            hidden (a coat over a top). These pixels are hidden too: the garment may or may not reach
             under them, whatever its amodal mask says (module docstring).
         mask_shown_under: same shape, bool, or None: where garments worn under this one are seen
             (a top between a coat's open fronts). The garment does not cover these pixels,
