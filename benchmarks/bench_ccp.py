@@ -106,19 +106,12 @@ def main() -> None:
     if args.no_fit:
         cfg = dataclasses.replace(cfg, silhouette_fit=None)
     else:
-        if args.no_shown_under:
-            cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit,
-                                                                              shown_under_outside=False))
-        if args.no_covered_hidden:
-            cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit, covered_hidden=False))
-        if args.body_deep_weight is not None:
-            cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit,
-                                                                              body_deep_weight=args.body_deep_weight))
-        if args.body_weight is not None:
-            cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit,
-                                                                              body_weight=args.body_weight))
-        if args.no_free_form:
-            cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit, free_form=None))
+        fit = {"shown_under_outside": False} if args.no_shown_under else {}
+        fit |= {"covered_hidden": False} if args.no_covered_hidden else {}
+        fit |= {"free_form": None} if args.no_free_form else {}
+        fit |= {k: v for k, v in (("body_weight", args.body_weight), ("body_deep_weight", args.body_deep_weight))
+                if v is not None}
+        cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit, **fit))
     ious, right, rows, cat_ious, union_ious, own_ious, inside = [], [], [], [], [], {}, []
     for pid in val:
         labels = np.asarray(Image.open(CCP / "labels" / f"{pid}.png"))

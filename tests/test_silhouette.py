@@ -466,17 +466,24 @@ def test_fit_rejects_bad_inputs(garment):
     assert SigmaSchedule(2.0, 0.5).at(0, 3) == 2.0 and SigmaSchedule(2.0, 0.5).at(2, 3) == pytest.approx(0.5)
 
 
+def _shrunk_masks_and_body(g, shrink: float, radius: float):
+    """The skirt's mask shrunk to ``shrink`` about its centroid, and a body: a closed cylinder of
+    ``radius`` about the z axis from z = 0.35 to 0.95 m (the skirt's waist is at ~0.16 m)."""
+    trimesh = pytest.importorskip("trimesh")
+    posed = g["posed"](g["alpha_true"])
+    c = posed.mean(axis=0)
+    mask = hard_silhouette(c + shrink * (posed - c), g["faces"], g["camera"])
+    body = trimesh.creation.cylinder(radius=radius, segment=(np.array([0, 0, 0.35]), np.array([0, 0, 0.95])),
+                                     sections=64)
+    return mask, np.asarray(body.vertices), np.asarray(body.faces)
+
+
 def test_fit_with_the_body_keeps_the_garment_out_of_it(garment):
     """Masks of the skirt shrunk to 80 %: fitted alone it shrinks into a body (a cylinder just
     inside its waist); with the body's term E_body it stays (nearly all) outside."""
-    trimesh = pytest.importorskip("trimesh")
     g = garment
     posed = g["posed"](g["alpha_true"])
-    c = posed.mean(axis=0)
-    mask = hard_silhouette(c + 0.8 * (posed - c), g["faces"], g["camera"])
-    body = trimesh.creation.cylinder(radius=0.155, segment=(np.array([0, 0, 0.35]), np.array([0, 0, 0.95])),
-                                     sections=64)
-    bv, bf = np.asarray(body.vertices), np.asarray(body.faces)
+    mask, bv, bf = _shrunk_masks_and_body(g, 0.8, 0.155)
 
     def inside(vertices):
         r = np.linalg.norm(vertices[:, :2], axis=1)
@@ -493,16 +500,10 @@ def test_fit_with_the_body_keeps_the_garment_out_of_it(garment):
 
 def test_deep_body_term_stops_the_deep_sinking(garment):
     """Masks of the skirt shrunk to 70 %, a body (cylinder) 2 cm wider than its waist: fitted
-    without a body term the skirt sinks centimetres into it; E_deep alone (w_body 0) lifts what is deeper than D, and with D
-    beyond the deepest point it changes nothing."""
-    trimesh = pytest.importorskip("trimesh")
+    without a body term the skirt sinks centimetres into it; E_deep alone (w_body 0) lifts what
+    is deeper than D, and with D beyond the deepest point it changes nothing."""
     g = garment
-    posed = g["posed"](g["alpha_true"])
-    c = posed.mean(axis=0)
-    mask = hard_silhouette(c + 0.7 * (posed - c), g["faces"], g["camera"])
-    body = trimesh.creation.cylinder(radius=0.175, segment=(np.array([0, 0, 0.35]), np.array([0, 0, 0.95])),
-                                     sections=64)
-    bv, bf = np.asarray(body.vertices), np.asarray(body.faces)
+    mask, bv, bf = _shrunk_masks_and_body(g, 0.7, 0.175)
 
     def depths(vertices):
         r = np.linalg.norm(vertices[:, :2], axis=1)
