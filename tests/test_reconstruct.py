@@ -128,6 +128,29 @@ def test_layer_over_with_faces_moves_the_outer_garment_as_a_sheet():
                                   outer_v + [0, 0, 0.1])  # nothing under: unchanged
 
 
+def test_wear_in_order_lays_each_garment_over_all_before_it():
+    from garverse.garment.posing import layer_over, wear_in_order
+
+    bump = lambda xy: 0.02 * np.clip(1 - np.linalg.norm(xy, axis=1) / 0.03, 0, None)  # noqa: E731
+    inner = _grid_sheet(41, 0.005, bump)
+    middle = _grid_sheet(31, 0.0067, lambda xy: np.full(len(xy), 0.002))
+    outer = _grid_sheet(21, 0.01, lambda xy: np.full(len(xy), 0.001))
+    meshes = [inner, middle, outer]
+    worn = wear_in_order([m[0] for m in meshes], [m[1] for m in meshes])
+    np.testing.assert_array_equal(worn[0], inner[0])            # the innermost is not moved
+    mid = layer_over(middle[0], inner[0], inner[1])
+    np.testing.assert_allclose(worn[1], mid, atol=0)
+    np.testing.assert_allclose(worn[2], layer_over(layer_over(outer[0], inner[0], inner[1]), mid, middle[1]), atol=0)
+    # stacked over the 2 cm bump: the centre vertices, 2 and 1 mm up before, pushed out onto its
+    # slope (the closest points), the outer one over the middle one
+    centre = [int(np.argmin(np.linalg.norm(m[0][:, :2], axis=1))) for m in meshes]
+    assert worn[2][centre[2], 2] > worn[1][centre[1], 2] > 0.015
+    sheet = wear_in_order([m[0] for m in meshes], [m[1] for m in meshes], "sheet")
+    np.testing.assert_allclose(sheet[1], layer_over(middle[0], inner[0], inner[1], outer_faces=middle[1]), atol=0)
+    with pytest.raises(ValueError, match="layering"):
+        wear_in_order([inner[0]], [inner[1]], "cloth")
+
+
 def test_skinned_glb_reproduces_our_lbs(body, tmp_path):
     from garverse.body.anny_body import lbs
     from garverse.io.gltf import read_skinned_glb, write_skinned_glb

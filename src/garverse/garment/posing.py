@@ -166,3 +166,19 @@ def layer_over(outer_vertices: np.ndarray, inner_vertices: np.ndarray, inner_fac
     solve = spla.factorized((graph_laplacian(np.asarray(outer_faces), len(start)) + sp.diags(w)).tocsc())
     smooth = np.stack([solve(w * d[:, k]) for k in range(3)], axis=1)
     return _push_over(start + smooth, inner_vertices, inner_faces, margin, reach)
+
+
+def wear_in_order(posed: list[np.ndarray], faces: list[np.ndarray], layering: str = "vertex") -> list[np.ndarray]:
+    """An outfit's posed garments, innermost first, each laid over those before it
+    (:func:`layer_over`, per vertex or, ``layering="sheet"``, as a sheet over its own faces): the
+    final (N_k, 3) float64 vertices of each garment, in the same order. The coarse and the fine
+    level both wear their garments through this."""
+    if layering not in ("vertex", "sheet"):
+        raise ValueError(f"layering must be 'vertex' or 'sheet', got {layering!r}")
+    worn: list[np.ndarray] = []
+    for k, (x, f) in enumerate(zip(posed, faces)):
+        x = np.asarray(x, dtype=np.float64)
+        for j in range(k):
+            x = layer_over(x, worn[j], faces[j], outer_faces=f if layering == "sheet" else None)
+        worn.append(x)
+    return worn

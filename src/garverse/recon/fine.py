@@ -418,13 +418,13 @@ def refine_person(rec, config: FineConfig, register: Registrar | None, workers: 
     (``fine_skipped``); when the models cannot be loaded, every garment stays coarse and
     ``rec.fine_skipped`` says why. ``workers``: processes refining the garments at once
     (``core.parallel.map_forked``; the layering follows in this process, in order). ``layering``:
-    "sheet" or "vertex", as ``recon.reconstruct.ReconstructConfig.layering``."""
+    as ``recon.reconstruct.ReconstructConfig``'s (``garment.posing.wear_in_order``)."""
     import dataclasses
 
     import torch
 
     from garverse.body.anny_body import get_body, inverse_lbs
-    from garverse.garment.posing import layer_over, resolve_collisions
+    from garverse.garment.posing import resolve_collisions, wear_in_order
 
     t = time.perf_counter()
     try:
@@ -452,24 +452,23 @@ def refine_person(rec, config: FineConfig, register: Registrar | None, workers: 
     t = time.perf_counter()
     refined = map_forked(refine, rec.garments, workers, preload=WORKER_IMPORTS)
     timings["fine.garments_wall"] = time.perf_counter() - t
-    garments, worn = [], []
-    for g, (fine, reason) in zip(rec.garments, refined):
+    # refined garments are lifted out of the body, then worn in order over the others' final meshes
+    t = time.perf_counter()
+    meshes = [resolve_collisions(fine.mesh.vertices, rec.body_vertices_posed, body_faces, faces=g.faces)
+              if fine is not None else g.vertices_posed for g, (fine, _) in zip(rec.garments, refined)]
+    meshes = wear_in_order(meshes, [g.faces for g in rec.garments], layering)
+    timings["fine.layering"] = time.perf_counter() - t
+    garments = []
+    for g, posed, (fine, reason) in zip(rec.garments, meshes, refined):
         t = time.perf_counter()
-        coarse = TriMesh(g.vertices_posed, g.faces)
-        if fine is None:
-            log.warning("%s: fine level skipped: %s", g.guess.category, reason)
-            garments.append(dataclasses.replace(g, fine_skipped=reason))
-            worn.append(coarse)
-            continue
-        posed = resolve_collisions(fine.mesh.vertices, rec.body_vertices_posed, body_faces, faces=g.faces)
-        for inner in worn:  # worn over the garments put on before it (their final meshes)
-            posed = layer_over(posed, inner.vertices, inner.faces,
-                               outer_faces=g.faces if layering == "sheet" else None)
         rest = inverse_lbs(torch.as_tensor(posed)[None], torch.as_tensor(g.skin_weights), bone_t)[0].numpy()
+        if fine is None:  # stays coarse (laid over the fine garments under it)
+            log.warning("%s: fine level skipped: %s", g.guess.category, reason)
+            garments.append(dataclasses.replace(g, fine_skipped=reason, vertices_posed=posed, vertices_rest=rest))
+            continue
         garments.append(dataclasses.replace(g, vertices_posed=posed, vertices_rest=rest, level="fine",
                                             vertices_coarse=g.vertices_posed, fine=fine.record(), fine_skipped=None))
-        worn.append(TriMesh(posed, g.faces))
-        # its own refinement (in whichever process ran it) and the layering here
+        # its own refinement (in whichever process ran it) and its bind pose here
         timings[f"fine.{g.guess.category}"] = fine.timings_s["total"] + time.perf_counter() - t
     return dataclasses.replace(rec, garments=garments, timings_s=timings, fine_skipped=None)
 

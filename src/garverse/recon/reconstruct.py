@@ -194,7 +194,7 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
     from garverse.body.anny_body import get_body, inverse_lbs
     from garverse.garment.bodyfit import body_context, mean_body_context
     from garverse.garment.pca import load_shipped_pca
-    from garverse.garment.posing import layer_over, pose_garment, resolve_collisions
+    from garverse.garment.posing import pose_garment, resolve_collisions, wear_in_order
     from garverse.garment.skinning import transfer_skinning
     from garverse.garment.templates import get_template
 
@@ -266,22 +266,21 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
 
         for g in guesses:
             template_smooth_modes(g.category, ff.num_modes)
-    # each garment on its own core (``config.workers`` forked workers), then layered in order
+    # each garment on its own core (``config.workers`` forked workers), then worn in order
     done = map_forked(coarse_garment, guesses, config.workers)
+    t = time.perf_counter()
+    worn = wear_in_order([d[1] for d in done], [d[2] for d in done], config.layering)
+    timings["layering"] = time.perf_counter() - t
     garments: list[ReconstructedGarment] = []
-    posed_so_far: list[TriMesh] = []
-    for g, (g_tpose, posed, faces, tr, coefficients, source, fit, skipped, fit_s, seconds) in zip(guesses, done):
+    for g, posed, (g_tpose, _, faces, tr, coefficients, source, fit, skipped, fit_s, seconds) in zip(guesses, worn,
+                                                                                                      done):
         t = time.perf_counter()
         if fit_s is not None:
             timings[f"fit.{g.category}"] = fit_s
-        for inner in posed_so_far:  # worn over the garments put on before it
-            posed = layer_over(posed, inner.vertices, inner.faces,
-                               outer_faces=faces if config.layering == "sheet" else None)
         w = torch.as_tensor(tr.skin_weights)
         rest_v = inverse_lbs(torch.as_tensor(posed)[None], w, bone_t.double()[None])[0].numpy()
         garments.append(ReconstructedGarment(g, g_tpose, posed, rest_v, faces, tr.skin_weights, coefficients, source,
                                              fit, skipped))
-        posed_so_far.append(TriMesh(posed, faces))
         timings[f"garment.{g.category}"] = seconds + time.perf_counter() - t
     return PersonReconstruction(res, garments, state.vertices_rest[0].double().numpy(), body_posed,
                                 rest["rest_bone_poses"][0].double().numpy(), bone_t.double().numpy(), timings)
