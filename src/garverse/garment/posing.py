@@ -140,7 +140,9 @@ def layer_over(outer_vertices: np.ndarray, inner_vertices: np.ndarray, inner_fac
     (a screened Laplace equation, one sparse solve), and the rule is applied once more to what is
     still under the inner garment. Vertex by vertex, neighbours whose closest inner points lie on
     different folds were pushed to different places: a coat over a long dress tore at its front
-    edges, and a top over a dress's neckline stood up in flaps (CCP val 0528, session 14).
+    edges, and a top over a dress's neckline stood up in flaps (CCP val 0528, session 14). Over 24
+    CCP train photos the sheet moved more of each outer garment than the rule, for slightly lower
+    IoU, so reconstruction keeps the rule by default (docs/silhouette.md).
 
     Args:
         outer_vertices: (N, 3) posed outer garment, world metres.
