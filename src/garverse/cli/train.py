@@ -65,6 +65,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--no-coarse-prior", action="store_true",
                    help="the ablation without the coarse prior: no signed offset of the posed coarse garment")
     g.add_argument("--no-normals", action="store_true", help="the ablation without the normal maps")
+    g.add_argument("--normal-model", default=None,
+                   help="normal estimator whose predicted maps the network trains and validates on: a checkpoint, "
+                        "'shipped', or 'none' for the true maps only (default: the preset's; ship: shipped)")
+    g.add_argument("--predicted-normals", type=float, default=None,
+                   help="probability that a training sample reads the predicted normal maps rather than the true "
+                        "ones (default: the preset's; ship: 1)")
     return p
 
 
@@ -169,12 +175,26 @@ def run_implicit(args: argparse.Namespace) -> int:
 
     from garverse.train.implicit import IMPLICIT_PRESETS, train_implicit
 
+    presets, inputs = IMPLICIT_PRESETS, []
+    if args.normal_model is not None or args.predicted_normals is not None:
+        changes = {}
+        if args.normal_model is not None:
+            changes["normal_model"] = None if args.normal_model == "none" else args.normal_model
+            inputs += ["--normal-model", args.normal_model]
+            if changes["normal_model"] is None:
+                changes["predicted_normals"] = 0.0
+        if args.predicted_normals is not None:
+            changes["predicted_normals"] = args.predicted_normals
+            inputs += ["--predicted-normals", str(args.predicted_normals)]
+        presets = {k: dataclasses.replace(v, **changes) for k, v in presets.items()}  # ValueError: exit 2
     flags = [f for f, on in (("--no-coarse-prior", args.no_coarse_prior), ("--no-normals", args.no_normals)) if on]
+    if args.no_coarse_prior or args.no_normals:
+        presets = {k: dataclasses.replace(v, model=dataclasses.replace(
+            v.model, use_coarse_prior=not args.no_coarse_prior, use_normals=not args.no_normals))
+            for k, v in presets.items()}
+    flags = inputs + flags
     if not flags:
-        return _run(args, IMPLICIT_PRESETS, train_implicit)
-    presets = {k: dataclasses.replace(v, model=dataclasses.replace(
-        v.model, use_coarse_prior=not args.no_coarse_prior, use_normals=not args.no_normals))
-        for k, v in IMPLICIT_PRESETS.items()}
+        return _run(args, presets, train_implicit)
     return _run_ablation(args, presets, train_implicit, flags)
 
 

@@ -24,8 +24,10 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -92,3 +94,55 @@ def load_normal_estimator(path: str | os.PathLike, device: str = "cpu") -> Loade
 
     model, config, meta = load_module(path, NormalEstimatorConfig, NormalEstimator, device)
     return LoadedNormalEstimator(model, config, meta)
+
+
+def shipped_normal_estimator() -> Path:
+    """Where the shipped normal estimator lives (``assets/normals/normal_estimator.safetensors``, made
+    as its ``provenance.json`` says; it may be absent from an install)."""
+    from importlib import resources
+
+    return Path(str(resources.files("garverse"))) / "assets" / "normals" / "normal_estimator.safetensors"
+
+
+def crop_maps_to_image(maps, box, image_hw: tuple[int, int]) -> np.ndarray:
+    """(C, S, S) maps over the square crop ``box`` (``models.coarse.CropBox``, as
+    ``models.coarse.sample_source`` samples it: map pixel k's centre at ``x0 + (k + 0.5) side / S``)
+    -> (H, W, C) float32 in image pixels: each image pixel centre inside the box bilinearly sampled
+    from the maps (edge values held at the border half-pixel), 0 outside the box."""
+    h, w = image_hw
+    m = torch.as_tensor(maps, dtype=torch.float32)
+    out = np.zeros((h, w, m.shape[0]), np.float32)
+    c0, c1 = max(0, int(np.floor(box.x0))), min(w, int(np.ceil(box.x0 + box.side)))
+    r0, r1 = max(0, int(np.floor(box.y0))), min(h, int(np.ceil(box.y0 + box.side)))
+    if c1 <= c0 or r1 <= r0:
+        return out
+    u = (np.arange(c0, c1) + 0.5 - box.x0) * (2.0 / box.side) - 1.0  # align_corners=False: +-1 = crop edges
+    v = (np.arange(r0, r1) + 0.5 - box.y0) * (2.0 / box.side) - 1.0
+    gu, gv = np.meshgrid(u, v, indexing="xy")
+    grid = torch.as_tensor(np.stack([gu, gv], -1)[None], dtype=torch.float32)
+    inside = (np.abs(gu) <= 1.0) & (np.abs(gv) <= 1.0)
+    sampled = F.grid_sample(m[None], grid, mode="bilinear", padding_mode="border", align_corners=False)[0]
+    out[r0:r1, c0:c1] = np.where(inside[..., None], sampled.permute(1, 2, 0).numpy(), 0.0)
+    return out
+
+
+def predict_normal_maps(normal_model: LoadedNormalEstimator, rgb: np.ndarray, mask_visible: np.ndarray,
+                    mask_amodal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((H, W, 3) front, (H, W, 3) back) float32 unit camera-frame normals of the garment in the
+    photo's pixels from a loaded normal estimator (``models.normals.load_normal_estimator``): its
+    crop (``coarse_input``) predicted and put back (:func:`crop_maps_to_image`), renormalised, 0
+    off the amodal mask (as a render view's maps). The fine level's first step
+    (``recon.fine``), and the implicit surface's training inputs when it trains on predicted normals
+    (``train.implicit``)."""
+    from garverse.models.coarse import coarse_input, crop_box
+
+    model, cfg, _ = normal_model
+    x = coarse_input(rgb, mask_visible, mask_amodal, cfg.input_size, cfg.crop_margin)
+    with torch.no_grad():
+        maps = model(x[None])[0]
+    img = crop_maps_to_image(maps, crop_box(mask_amodal, cfg.crop_margin), mask_amodal.shape)
+    out = []
+    for part in (img[..., 0:3], img[..., 3:6]):
+        n = part / np.maximum(np.linalg.norm(part, axis=-1, keepdims=True), 1e-6)
+        out.append(np.where(mask_amodal[..., None], n, 0.0).astype(np.float32))
+    return out[0], out[1]

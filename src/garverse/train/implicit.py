@@ -64,8 +64,10 @@ from garverse.geometry.sampling import sample_surface
 from garverse.io.config_dict import dataclass_to_dict
 from garverse.io.synth_items import FineItem, SynthIndex
 from garverse.models.coarse import CoarseSource, CropBox, sample_source
-from garverse.models.implicit import (SDF_CHANNEL, CoarsePrior, ImplicitSurface, ImplicitSurfaceConfig, coarse_prior,
+from garverse.models.implicit import (NORMAL_CHANNELS, SDF_CHANNEL, CoarsePrior, ImplicitSurface, ImplicitSurfaceConfig, coarse_prior,
                                       depth_reference_m, implicit_source, query_features)
+from garverse.models.normals import (LoadedNormalEstimator, load_normal_estimator, predict_normal_maps,
+                                     shipped_normal_estimator)
 from garverse.train.coarse import CoarseAugment, augment_channels
 from garverse.train.fine_data import BodyCache, cropped_views, open_synthesis, posed_coarse_garment, split_items
 from garverse.train.loop import SHIP, SMOKE, LrSchedule, TrainConfig, TrainResult, check_out_dir, seed_everything, train
@@ -117,6 +119,21 @@ class ImplicitTrainConfig:
     """Binary cross-entropy on the logits, or the paper's L1 on the occupancy."""
     categories: tuple[Category, ...] = ()
     """Categories to train on; empty: all of the synthesis's."""
+    normal_model: str | None = None
+    """A ``garverse train normals`` checkpoint, or ``"shipped"`` (``models.normals.shipped_normal_estimator``):
+    its predicted normal maps of every view (``models.normals.predict_normal_maps``, as the fine
+    level computes them at test time) are kept beside the true ones; validation then reads them
+    (the test-time inputs) and also reports the metrics on the true maps (``*_true_normals``).
+    None: the true maps only (the paper's set-up)."""
+    predicted_normals: float = 0.0
+    """Probability that a training sample's normal maps are the estimator's rather than the truth
+    (needs ``normal_model``)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.predicted_normals <= 1.0:
+            raise ValueError(f"predicted_normals must be in [0, 1], got {self.predicted_normals}")
+        if self.predicted_normals > 0 and self.normal_model is None:
+            raise ValueError("predicted_normals > 0 needs a normal_model")
 
 
 _SMOKE_MODEL = ImplicitSurfaceConfig(input_size=64, widths=(8, 8, 16, 24, 32), blocks=(1, 1, 1, 1), decoder_width=16,
@@ -127,7 +144,7 @@ IMPLICIT_PRESETS: dict[str, ImplicitTrainConfig] = {
     "smoke": ImplicitTrainConfig(train=SMOKE, model=_SMOKE_MODEL,
                                  sampling=ImplicitSampling(num_surface=600, num_band=300, num_uniform=100,
                                                            points_per_sample=256)),
-    "ship": ImplicitTrainConfig(),
+    "ship": ImplicitTrainConfig(normal_model="shipped", predicted_normals=1.0),
 }
 
 
@@ -192,6 +209,9 @@ class ViewRecord:
     item: int
     """Index of the item's :class:`QueryPoints` in the dataset."""
     name: str
+    predicted: torch.Tensor | None = None
+    """(6, h, w) float16: the normal estimator's front and back maps through the same window as
+    ``source`` (its channels 5-10), or None."""
 
 
 class ImplicitDataset(torch.utils.data.Dataset):
@@ -200,10 +220,13 @@ class ImplicitDataset(torch.utils.data.Dataset):
     pixels, ``sample`` int64 (module docstring)."""
 
     def __init__(self, views: list[ViewRecord], items: list[QueryPoints], input_size: int,
-                 points_per_sample: int, augment: CoarseAugment, seed: int):
+                 points_per_sample: int, augment: CoarseAugment, seed: int, predicted_normals: float = 0.0):
         self.views, self.items = views, items
         self.input_size, self.points_per_sample = int(input_size), int(points_per_sample)
         self.augment, self.seed = augment, int(seed)
+        self.predicted_normals = float(predicted_normals)
+        """Probability that a sample reads its view's predicted normal maps (1: always, 0: never;
+        between: drawn per sample and epoch with the augmentation's generator)."""
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -216,6 +239,16 @@ class ImplicitDataset(torch.utils.data.Dataset):
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
+    def _reads_predicted(self, v: ViewRecord, i: int, rng: np.random.Generator | None) -> bool:
+        p = self.predicted_normals
+        if p <= 0.0 or v.predicted is None:
+            return False
+        if p >= 1.0:
+            return True
+        # its own stream, so the other draws stay those of a run without predicted normals
+        return bool(np.random.default_rng([self.seed, self.epoch, i, 1]).random() < p) if rng is not None \
+            else bool(np.random.default_rng([self.seed, i, 1]).random() < p)
+
     def __getitem__(self, i: int) -> dict:
         v, aug = self.views[i], self.augment
         box, rng = v.box, None
@@ -223,7 +256,10 @@ class ImplicitDataset(torch.utils.data.Dataset):
             rng = np.random.default_rng([self.seed, self.epoch, i])
             s = aug.box_shift
             box = box.moved(rng.uniform(-s, s), rng.uniform(-s, s), rng.uniform(*aug.box_scale))
-        src = dataclasses.replace(v.source, channels=v.source.channels.float())
+        channels = v.source.channels
+        if self._reads_predicted(v, i, rng):
+            channels = torch.cat([channels[:NORMAL_CHANNELS.start], v.predicted])
+        src = dataclasses.replace(v.source, channels=channels.float())
         image = sample_source(src, box, self.input_size)
         if rng is not None:
             image[:5] = augment_channels(image[:5], aug, rng)
@@ -248,9 +284,12 @@ def prepare_item(item: FineItem, smooth_iterations: int, sampling: ImplicitSampl
 
 def load_implicit_dataset(index: SynthIndex, split: Literal["train", "test"], categories: tuple[str, ...],
                           config: ImplicitSurfaceConfig, sampling: ImplicitSampling, augment: CoarseAugment,
-                          seed: int) -> ImplicitDataset:
+                          seed: int, normal_model: LoadedNormalEstimator | None = None,
+                          predicted_normals: float = 0.0) -> ImplicitDataset:
     """Samples of ``split`` of ``categories``; views with an empty amodal mask are skipped (logged),
-    and so is an item without views. Item points are seeded by (seed, class id, item index)."""
+    and so is an item without views. Item points are seeded by (seed, class id, item index).
+    With ``normal_model``, each view also keeps the estimator's normal maps (read with probability
+    ``predicted_normals``)."""
     smooth = int(index.config.get("skin_smoothing_iterations", 10))
     views, items = [], []
     size = config.input_size
@@ -266,12 +305,18 @@ def load_implicit_dataset(index: SynthIndex, split: Literal["train", "test"], ca
             src = implicit_source(view.image, view.mask_visible, view.mask_amodal, view.normals_garment_front,
                                   view.normals_garment_back, box, size, augment.reach)
             src = dataclasses.replace(src, channels=src.channels.half())
+            predicted = None
+            if normal_model is not None:
+                front, back = predict_normal_maps(normal_model, view.image, view.mask_visible, view.mask_amodal)
+                # the same window as the true maps: colour and masks are the view's, only the normals differ
+                predicted = implicit_source(view.image, view.mask_visible, view.mask_amodal, front, back, box, size,
+                                            augment.reach).channels[NORMAL_CHANNELS].half()
             records.append(ViewRecord(src, box, view.camera, depth_reference_m(view.camera, coarse.vertices),
-                                      len(items), f"{cat}/{i:05d}/{vd}"))
+                                      len(items), f"{cat}/{i:05d}/{vd}", predicted))
         if records:
             views.extend(records)
             items.append(pts)
-    return ImplicitDataset(views, items, size, sampling.points_per_sample, augment, seed)
+    return ImplicitDataset(views, items, size, sampling.points_per_sample, augment, seed, predicted_normals)
 
 
 # --- loss and metrics ----------------------------------------------------------------------------
@@ -316,6 +361,19 @@ def implicit_metrics(model: ImplicitSurface, dataset: ImplicitDataset, batch_siz
             "coarse_prior_iou": occupancy_iou(c, g), "coarse_prior_accuracy": float((c == g).mean())}
 
 
+def _metrics_both_normals(model: ImplicitSurface, dataset: ImplicitDataset, batch_size: int) -> dict[str, float]:
+    """:func:`implicit_metrics` on the predicted normal maps (the test-time inputs), and with the
+    true ones under ``*_true_normals`` (comparable with a run trained without a normal model)."""
+    out = implicit_metrics(model, dataset, batch_size)
+    p = dataset.predicted_normals
+    dataset.predicted_normals = 0.0
+    try:
+        truth = implicit_metrics(model, dataset, batch_size)
+    finally:
+        dataset.predicted_normals = p
+    return {**out, **{f"{k}_true_normals": v for k, v in truth.items() if not k.startswith("coarse_prior")}}
+
+
 # --- the run -------------------------------------------------------------------------------------
 
 
@@ -330,9 +388,17 @@ def train_implicit(data_dir: str | os.PathLike, out_dir: str | os.PathLike, conf
     categories = tuple(sorted(categories, key=lambda c: category_spec(c).class_id))
     seed = config.train.seed
     t0 = time.perf_counter()
-    train_set = load_implicit_dataset(index, "train", categories, config.model, config.sampling, config.augment, seed)
+    normal_model = None
+    if config.normal_model is not None:
+        path = shipped_normal_estimator() if config.normal_model == "shipped" else Path(config.normal_model)
+        if not path.is_file():
+            raise ValueError(f"normal model {path} not found (train it with `garverse train normals`)")
+        normal_model = load_normal_estimator(path)
+    train_set = load_implicit_dataset(index, "train", categories, config.model, config.sampling, config.augment, seed,
+                                      normal_model, config.predicted_normals)
     val_set = load_implicit_dataset(index, "test", categories, config.model, config.sampling,
-                                    dataclasses.replace(config.augment, enabled=False), seed)
+                                    dataclasses.replace(config.augment, enabled=False), seed, normal_model,
+                                    1.0 if normal_model is not None else 0.0)
     prepare_s = time.perf_counter() - t0
     if len(train_set) == 0:
         raise ValueError(f"{data_dir}: no training samples (train split empty or without usable views)")
@@ -348,6 +414,8 @@ def train_implicit(data_dir: str | os.PathLike, out_dir: str | os.PathLike, conf
     extra = {"inputs": {"data": str(data_dir)}, "implicit_config": dataclass_to_dict(config), "data_counts": counts}
     loss_fn = functools.partial(implicit_loss, kind=config.loss)
     metrics_fn = functools.partial(implicit_metrics, batch_size=config.train.batch_size)
+    if normal_model is not None:
+        metrics_fn = functools.partial(_metrics_both_normals, batch_size=config.train.batch_size)
     label = "occupancy BCE" if config.loss == "bce" else "occupancy L1"
     return train(model, train_set, val_set, loss_fn, config.train, out_dir, config.model, metrics_fn=metrics_fn,
                  metadata=metadata, manifest_extra=extra, name=CHECKPOINT_NAME, loss_label=label, resume=resume)
