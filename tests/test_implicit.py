@@ -424,3 +424,72 @@ def test_cli_trains_the_ablations(mini_synth_run, tmp_path):
     loaded = load_implicit_surface(tmp_path / "o" / "implicit_surface.safetensors")
     assert not loaded.config.use_coarse_prior and not loaded.config.use_normals
     assert loaded.metadata["command"].endswith("--no-coarse-prior --no-normals")
+
+
+def _untrained_normal_estimator():
+    """A seeded untrained smoke-sized normal estimator (its maps differ from the truth everywhere)."""
+    from garverse.models.normals import LoadedNormalEstimator, NormalEstimator
+    from garverse.train.normals import NORMAL_PRESETS
+
+    cfg = NORMAL_PRESETS["smoke"].model
+    torch.manual_seed(0)
+    return LoadedNormalEstimator(NormalEstimator(cfg).eval(), cfg, {})
+
+
+@pytest.mark.slow
+def test_predicted_normals_replace_only_the_normal_channels(mini_synth_run):
+    """A dataset with a normal model reads the estimator's maps (``predict_normal_maps``, the fine
+    level's test-time inputs) in channels 5-10 and the view's colour, masks and points otherwise;
+    with probability 1/2 both kinds are drawn, on their own stream (the other draws unchanged)."""
+    import dataclasses
+
+    from garverse.models.implicit import implicit_input
+    from garverse.models.normals import predict_normal_maps
+    from garverse.train.fine_data import cropped_views
+
+    root, _ = mini_synth_run
+    index = read_synth_index(root)
+    cat = index.categories[0]
+    normals = _untrained_normal_estimator()
+    off = dataclasses.replace(SMOKE.augment, enabled=False)
+    truth = load_implicit_dataset(index, "test", (cat,), SMOKE.model, SMOKE.sampling, off, 0)
+    pred = load_implicit_dataset(index, "test", (cat,), SMOKE.model, SMOKE.sampling, off, 0, normals, 1.0)
+    t, p = truth[0], pred[0]
+    torch.testing.assert_close(p["image"][:NORMAL_CHANNELS.start], t["image"][:NORMAL_CHANNELS.start])
+    torch.testing.assert_close(p["points"], t["points"])
+    assert (p["image"][NORMAL_CHANNELS] - t["image"][NORMAL_CHANNELS]).abs().max() > 0.1
+    # oracle: the fine level's own input built from the estimator's maps (float16 storage aside)
+    item_i = int(pred.names[0].split("/")[1])
+    _, view, _ = next(cropped_views(index.item_dir("fine", cat, item_i), [pred.names[0].split("/", 2)[2]],
+                                    SMOKE.model.crop_margin))
+    front, back = predict_normal_maps(normals, view.image, view.mask_visible, view.mask_amodal)
+    want, _ = implicit_input(view.image, view.mask_visible, view.mask_amodal, front, back, SMOKE.model.input_size,
+                             SMOKE.model.crop_margin)
+    torch.testing.assert_close(p["image"], want, atol=2e-3, rtol=0)
+    # p = 1/2 on the training split: both kinds over the epochs, the rest as without a normal model
+    train_t = load_implicit_dataset(index, "train", (cat,), SMOKE.model, SMOKE.sampling,
+                                    dataclasses.replace(SMOKE.augment, mask_morph_prob=0.0), 0)
+    train_p = load_implicit_dataset(index, "train", (cat,), SMOKE.model, SMOKE.sampling,
+                                    dataclasses.replace(SMOKE.augment, mask_morph_prob=0.0), 0, normals, 0.5)
+    kinds = set()
+    for epoch in range(12):
+        train_t.set_epoch(epoch)
+        train_p.set_epoch(epoch)
+        a, b = train_t[0], train_p[0]
+        torch.testing.assert_close(b["points"], a["points"])
+        torch.testing.assert_close(b["image"][:NORMAL_CHANNELS.start], a["image"][:NORMAL_CHANNELS.start])
+        kinds.add(bool(torch.equal(b["image"][NORMAL_CHANNELS], a["image"][NORMAL_CHANNELS])))
+    assert kinds == {True, False}
+
+
+def test_predicted_normals_need_a_normal_model(tmp_path, capsys):
+    from garverse.train.implicit import ImplicitTrainConfig
+
+    with pytest.raises(ValueError, match="needs a normal_model"):
+        ImplicitTrainConfig(predicted_normals=0.5)
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        ImplicitTrainConfig(normal_model="shipped", predicted_normals=1.5)
+    rc = cli_main(["train", "implicit", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--preset", "smoke",
+                   "--predicted-normals", "0.5", "--no-progress"])
+    assert rc == 2 and "needs a normal_model" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
