@@ -227,6 +227,8 @@ def main() -> None:
     ap.add_argument("--dense-voxel-mm", type=float, default=None, help="voxel of --dense (default: --voxel-mm)")
     ap.add_argument("--voxel-mm", type=float, default=None, help="marching-cubes voxel (default FineConfig's)")
     ap.add_argument("--band-mm", type=float, default=None, help="band half-width (default FineConfig's)")
+    ap.add_argument("--displacement-smoothing", type=float, default=None,
+                    help="λ of the low-pass on the registration's displacement (default FineConfig's; 0: off)")
     ap.add_argument("--registration", choices=("full", "quick", "refine"), default="refine",
                     help="registration schedule (default refine, as FineConfig)")
     ap.add_argument("--views", type=int, default=1, help="views per test item")
@@ -276,7 +278,9 @@ def main() -> None:
     smooth = int(index.config.get("skin_smoothing_iterations", 10))
     base = FineConfig(registration=args.registration)
     base = dataclasses.replace(base, voxel_m=base.voxel_m if args.voxel_mm is None else args.voxel_mm / 1000.0,
-                               band_m=base.band_m if args.band_mm is None else args.band_mm / 1000.0)
+                               band_m=base.band_m if args.band_mm is None else args.band_mm / 1000.0,
+                               displacement_smoothing=base.displacement_smoothing if args.displacement_smoothing is None
+                               else args.displacement_smoothing)
     dense_voxel_m = base.voxel_m if args.dense_voxel_mm is None else args.dense_voxel_mm / 1000.0
     # variant -> (FineModels, FineConfig) of each refine_garment run
     runs: dict[str, tuple] = {}
@@ -306,6 +310,7 @@ def main() -> None:
                 print(json.dumps({"warning": f"{v}: its {kind} model has {flag}=True (not the ablation)",
                                   "path": runs[v][0].paths[kind]}), flush=True)
     print(json.dumps({"fine_config": {"voxel_m": base.voxel_m, "band_m": base.band_m,
+                                      "displacement_smoothing": base.displacement_smoothing,
                                       "registration": base.registration, "dense_voxel_m": dense_voxel_m,
                                       "no_prior_extraction": args.no_prior_extraction},
                       "variants": ["coarse"] + list(runs)}), flush=True)

@@ -210,6 +210,50 @@ def test_a_boundary_with_too_few_curve_points_keeps_the_coarse_loop(smoke_models
     assert fine.flipped_face_fraction == 0.0  # the spy returned the coarse garment itself
 
 
+@pytest.mark.slow
+def test_the_registered_displacement_is_low_pass_filtered(smoke_models, test_view):
+    """The fine mesh is M_P + the registration's displacement filtered by (I + λK)^-1
+    (``FineConfig.displacement_smoothing``; oracle: ``geometry.topology.screened_smooth``): a
+    uniform shift passes unchanged, per-vertex noise is damped, and λ = 0 keeps the registration's
+    mesh exactly."""
+    import dataclasses
+
+    from garverse.core.mesh import TriMesh
+    from garverse.geometry.topology import screened_smooth
+    from garverse.recon.fine import load_fine_models, refine_garment
+
+    view, coarse, cat = test_view
+    rng = np.random.default_rng(3)
+    shift = np.array([0.004, -0.002, 0.003])
+    noise = rng.normal(scale=0.003, size=coarse.vertices.shape)
+
+    def noisy_registrar(mesh, boundaries, target, curves, category, preset):
+        class Result:
+            seconds = {"nicp": 0.0}
+
+        Result.mesh = TriMesh(mesh.vertices + shift + noise, mesh.faces)
+        return Result()
+
+    cfg = _fast_config(smoke_models)
+    models = load_fine_models(cfg, noisy_registrar)
+    masks = (view.mask_visible, view.mask_amodal)
+    fine = refine_garment(view.image, masks, view.camera, coarse, cat, models, cfg)
+    lam = cfg.displacement_smoothing
+    assert lam > 0
+    want = coarse.vertices + screened_smooth(shift + noise, coarse.faces, 1.0 / lam)
+    np.testing.assert_allclose(fine.mesh.vertices, want, atol=1e-9)
+    np.testing.assert_array_equal(fine.mesh.faces, coarse.faces)
+    d = fine.mesh.vertices - coarse.vertices
+    np.testing.assert_allclose(d.mean(axis=0), (shift + noise).mean(axis=0), atol=1e-9)  # 1^T K = 0
+    assert np.linalg.norm(d - d.mean(0), axis=1).mean() < 0.6 * np.linalg.norm(noise - noise.mean(0), axis=1).mean()
+    assert "smoothing" in fine.timings_s
+    raw = refine_garment(view.image, masks, view.camera, coarse, cat, models,
+                         dataclasses.replace(cfg, displacement_smoothing=0.0))
+    np.testing.assert_allclose(raw.mesh.vertices, coarse.vertices + shift + noise, atol=1e-12)
+    with pytest.raises(ValueError, match="displacement_smoothing"):
+        dataclasses.replace(cfg, displacement_smoothing=-1.0)
+
+
 # --- reconstruct on a real photo ------------------------------------------------------------------
 
 

@@ -47,3 +47,46 @@ def test_remembered_modes_are_returned_and_checked():
     assert smooth_modes(faces, 4, 2)[1][0, 0] == given[0, 0]
     with pytest.raises(ValueError, match="modes must be"):
         remember_smooth_modes(faces, 4, np.array([0.0, 1.0]), given[:3])
+
+
+def _grid_faces(nx: int, ny: int) -> np.ndarray:
+    j, i = np.meshgrid(np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
+    a = (j * nx + i).ravel()
+    return np.concatenate([np.stack([a, a + 1, a + nx], 1), np.stack([a + 1, a + nx + 1, a + nx], 1)])
+
+
+def test_screened_smooth_by_hand_on_an_edge():
+    """Two vertices, one edge, weight w: (K + w I) x = w v with K = [[1, -1], [-1, 1]] gives
+    x = (v0 + v1) / 2 ± (v0 - v1) / 2 * w / (w + 2)."""
+    from garverse.geometry.topology import screened_smooth
+
+    faces = np.array([[0, 1, 1]])  # a degenerate face: the edge 0-1 alone
+    v = np.array([1.0, -1.0])
+    for w in (0.5, 1.0, 4.0):
+        np.testing.assert_allclose(screened_smooth(v, faces, w), [w / (w + 2), -w / (w + 2)], atol=1e-12)
+    with pytest.raises(ValueError):
+        screened_smooth(v, faces, 0.0)
+
+
+def test_screened_smooth_keeps_constants_and_damps_ripples():
+    """Properties on a 15 x 12 grid: a constant (and a weight-1 limit) passes unchanged, columns
+    are filtered independently, and a checkerboard ripple on a linear ramp loses most of its
+    amplitude while the ramp's mean stays."""
+    from garverse.geometry.topology import graph_laplacian, screened_smooth
+
+    nx, ny = 15, 12
+    faces = _grid_faces(nx, ny)
+    n = nx * ny
+    const = np.tile([0.3, -0.2, 0.1], (n, 1))
+    np.testing.assert_allclose(screened_smooth(const, faces, 0.5), const, atol=1e-12)
+    i, j = np.arange(n) % nx, np.arange(n) // nx
+    ramp = 0.01 * i
+    ripple = 0.005 * (-1.0) ** (i + j)
+    out = screened_smooth(np.stack([ramp + ripple, ramp], 1), faces, 0.5)
+    lap = graph_laplacian(faces, n)
+    rough = lambda x: float(x @ (lap @ x))  # noqa: E731  (sum over edges of squared differences)
+    np.testing.assert_allclose(screened_smooth(ramp, faces, 0.5), out[:, 1], atol=1e-12)
+    filtered = out[:, 0] - out[:, 1]  # the filter is linear: what became of the ripple
+    assert rough(filtered) < 0.05 * rough(ripple)
+    assert np.abs(filtered).max() < 0.25 * 0.005
+    assert out[:, 0].mean() == pytest.approx((ramp + ripple).mean(), abs=1e-12)  # 1^T K = 0

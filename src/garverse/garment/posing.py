@@ -154,10 +154,7 @@ def layer_over(outer_vertices: np.ndarray, inner_vertices: np.ndarray, inner_fac
     out = _push_over(outer_vertices, inner_vertices, inner_faces, margin, reach)
     if outer_faces is None:
         return out
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as spla
-
-    from garverse.geometry.topology import graph_laplacian
+    from garverse.geometry.topology import screened_smooth
 
     start = np.asarray(outer_vertices, dtype=np.float64)
     d = out - start
@@ -165,8 +162,7 @@ def layer_over(outer_vertices: np.ndarray, inner_vertices: np.ndarray, inner_fac
     if not pushed.any():
         return out
     w = np.where(pushed, LAYER_PUSH_WEIGHT, LAYER_STAY_WEIGHT)
-    solve = spla.factorized((graph_laplacian(np.asarray(outer_faces), len(start)) + sp.diags(w)).tocsc())
-    smooth = np.stack([solve(w * d[:, k]) for k in range(3)], axis=1)
+    smooth = screened_smooth(d, np.asarray(outer_faces), w)
     return _push_over(start + smooth, inner_vertices, inner_faces, margin, reach)
 
 

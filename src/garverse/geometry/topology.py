@@ -237,6 +237,26 @@ def graph_laplacian(faces: np.ndarray, num_vertices: int) -> sp.csr_matrix:
     return (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
 
 
+def screened_smooth(values: np.ndarray, faces: np.ndarray, weights) -> np.ndarray:
+    """The minimiser X of  sum_edges |X_i - X_j|^2 + sum_i w_i |X_i - V_i|^2  over a mesh's edge
+    graph: (K + diag(w)) X = diag(w) V, K the graph Laplacian (:func:`graph_laplacian`), one
+    sparse factorisation for all columns. ``values`` (N,) or (N, C); ``weights`` a scalar or (N,),
+    >= 0 with at least one > 0 per connected component (else the system is singular). A constant
+    weight w is the low-pass filter (I + K / w)^-1: constants pass unchanged, an edge-to-edge
+    oscillation is damped by 1 / (1 + 4 / w) or more."""
+    import scipy.sparse.linalg as spla
+
+    v = np.asarray(values, dtype=np.float64)
+    n = v.shape[0]
+    w = np.broadcast_to(np.asarray(weights, dtype=np.float64), (n,))
+    if (w < 0).any() or not (w > 0).any():
+        raise ValueError("weights must be >= 0 and not all 0")
+    solve = spla.factorized((graph_laplacian(faces, n) + sp.diags(w)).tocsc())
+    cols = v.reshape(n, -1)
+    out = np.stack([solve(w * cols[:, k]) for k in range(cols.shape[1])], axis=1)
+    return out.reshape(v.shape)
+
+
 def smooth_modes(faces: np.ndarray, num_vertices: int, num_modes: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``num_modes`` smoothest functions on the mesh's edge graph: the eigenvectors of
     :func:`graph_laplacian` with the smallest eigenvalues (the graph analogue of manifold harmonics,

@@ -15,7 +15,9 @@ Per garment (:func:`refine_garment`):
    per boundary (``models.boundary.predict_boundary_curves``); a boundary with fewer than
    ``FineConfig.min_curve_points`` curve points keeps M_P's loop itself as its target.
 4. **Registration** (§4.4): M_P (template topology, so skinning weights, files and GLB code stay
-   as for the coarse level) is registered onto M_I with the curves as boundary targets.
+   as for the coarse level) is registered onto M_I with the curves as boundary targets; the
+   displacement from M_P is then low-pass filtered over the template's edges
+   (``FineConfig.displacement_smoothing``), which keeps the correction and drops M_I's ripples.
 
 **Why the registration is passed in** (:class:`Registrar`): ``recon`` and ``register`` are both
 stages, and no stage imports another (tests/test_layers.py). The caller that may import both, the
@@ -24,7 +26,7 @@ CLI (``garverse.cli.reconstruct``), hands ``garverse.register.curve_targets.regi
 level, saying why.
 
 Models come from ``FineConfig.*_model``: a checkpoint path, or :data:`SHIPPED`, the files under
-``garverse/assets`` (:data:`SHIPPED_FINE_MODELS`, not shipped yet). Any missing or unreadable
+``garverse/assets`` (:data:`SHIPPED_FINE_MODELS`). Any missing or unreadable
 model makes the whole fine level unavailable (:class:`FineModelsUnavailable`, its message the
 reason reconstruct records).
 """
@@ -121,10 +123,20 @@ class FineConfig:
     about half the time (9-12 s against 16-20 s a garment; docs/reconstruction.md)."""
     cloud_seed: int = 0
     """Seed of the coarse point cloud the boundary predictor's triplane reads."""
+    displacement_smoothing: float = 2.0
+    """λ of a low-pass filter on the registration's displacement from M_P, d = registered - M_P:
+    the fine mesh is M_P + d̃ with (I + λ K) d̃ = d, K the template's edge-graph Laplacian
+    (``geometry.topology.screened_smooth``, one sparse solve, tens of ms); 0: off. The registration
+    follows the marching-cubes surface M_I into its voxel- and network-scale ripples; the filter
+    keeps the correction's broad shape. Chosen on test items 3-4 of each category of the train
+    synthesis (``runs/exp``, session 15): λ = 2 raised NC in all five (by 0.014-0.030) with Chamfer
+    within ±0.9 mm; λ = 10 and 50 raised NC a little more but cost trousers 1.4 and 3.6 mm."""
 
     def __post_init__(self) -> None:
         if not (self.band_m > 0 and self.voxel_m > 0):
             raise ValueError(f"band_m and voxel_m must be > 0 (got {self.band_m}, {self.voxel_m})")
+        if not self.displacement_smoothing >= 0:
+            raise ValueError(f"displacement_smoothing must be >= 0, got {self.displacement_smoothing}")
         if self.min_curve_points < 3:
             raise ValueError(f"min_curve_points must be >= 3 (a curve target), got {self.min_curve_points}")
 
@@ -345,6 +357,13 @@ def refine_garment(photo_rgb: np.ndarray, masks: tuple[np.ndarray, np.ndarray], 
     mesh = result.mesh
     if not np.array_equal(mesh.faces, coarse.faces) or not np.isfinite(mesh.vertices).all():
         raise ValueError(f"{category}: the registration returned another topology or non-finite vertices")
+    if config.displacement_smoothing > 0:
+        from garverse.geometry.topology import screened_smooth
+
+        t = time.perf_counter()
+        d = screened_smooth(mesh.vertices - coarse.vertices, coarse.faces, 1.0 / config.displacement_smoothing)
+        mesh = TriMesh(coarse.vertices + d, coarse.faces)
+        timings["smoothing"] = time.perf_counter() - t
 
     t = time.perf_counter()
     flipped = flipped_face_fraction(mesh, coarse)

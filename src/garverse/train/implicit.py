@@ -24,7 +24,14 @@ once and kept in memory (:func:`prepare_item`):
 Per view: the 11-channel crop (``models.implicit.implicit_source``: colour, masks and the view's
 ground-truth ``normals_garment_front`` / ``_back``, as the paper trains), its box, camera and z_ref;
 kept as the pooled window every jittered box samples from, in float16 (11 x (1.2 side)² x 2 bytes:
-0.2-1.3 MB a view for 80-200 px crops; float16 is ample for 8-bit colours and normals).
+0.2-1.3 MB a view for 80-200 px crops; float16 is ample for 8-bit colours and normals). With a
+``normal_model`` (the ship preset: the shipped normal estimator), the estimator's maps of the view
+(``models.normals.predict_normal_maps``, exactly as the fine level computes them at test time) are
+kept beside the true ones through the same window: a training sample reads them with probability
+``predicted_normals`` (ship: 1), validation always (the test-time inputs), and the validation
+metrics on the true maps are reported too (``*_true_normals``). Why: a network trained on true
+normal maps trusts their detail, and the estimator's maps (23-24° mean error) do not have it; at
+test time it then moved the surface in depth where the image says nothing (docs/implicit.md).
 
 A sample draws ``points_per_sample`` of its item's points (seeded by (seed, epoch, sample); a fixed
 draw for validation) and returns ``image`` (11, S, S), ``points`` (N, 7)
