@@ -74,6 +74,10 @@ def main() -> None:
     ap.add_argument("--no-covered-hidden", action="store_true",
                     help="the silhouette fit counts pixels of garments worn over a garment as outside it "
                          "unless its amodal mask has them (as before session 14)")
+    ap.add_argument("--implicit-model", default=None,
+                    help="the fine level's implicit surface checkpoint (default: the shipped one)")
+    ap.add_argument("--displacement-smoothing", type=float, default=None,
+                    help="the fine level's low-pass on the registered displacement (default FineConfig's; 0: off)")
     args = ap.parse_args()
     from garverse.core.compute import configure_threads
 
@@ -97,6 +101,11 @@ def main() -> None:
         cfg = dataclasses.replace(cfg, layering=args.layering)
     if args.registration:
         cfg = dataclasses.replace(cfg, fine=dataclasses.replace(cfg.fine, registration=args.registration))
+    if args.implicit_model:
+        cfg = dataclasses.replace(cfg, fine=dataclasses.replace(cfg.fine, implicit_model=args.implicit_model))
+    if args.displacement_smoothing is not None:
+        cfg = dataclasses.replace(cfg, fine=dataclasses.replace(cfg.fine,
+                                                                displacement_smoothing=args.displacement_smoothing))
     oracle = {"labels": None}
     if args.garment_masks == "labels":
         _install_label_oracle(oracle)
