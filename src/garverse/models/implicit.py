@@ -141,15 +141,22 @@ def implicit_source(rgb: np.ndarray, mask_visible: np.ndarray, mask_amodal: np.n
     ``rgb`` (H, W, 3) uint8 sRGB; masks (H, W) bool; normals (H, W, 3) float unit camera-frame.
     """
     base = coarse_source(rgb, mask_visible, mask_amodal, box, size, reach)
+    normals = normals_source(mask_amodal, normals_front, normals_back, box, size, reach)
+    # window_source depends only on (box, size, reach, image size): both windows are the same pixels
+    assert (normals.x0, normals.y0, normals.factor) == (base.x0, base.y0, base.factor)
+    return CoarseSource(torch.cat([base.channels, normals.channels]), base.x0, base.y0, base.factor)
+
+
+def normals_source(mask_amodal: np.ndarray, normals_front: np.ndarray, normals_back: np.ndarray, box: CropBox,
+                   size: int, reach: float = 1.0) -> CoarseSource:
+    """The six normal channels of :func:`implicit_source` alone (its channels 5-10, the same
+    window): front and back maps, 0 off the amodal mask."""
     for name, n in (("normals_front", normals_front), ("normals_back", normals_back)):
         _check_normals(np.asarray(n), mask_amodal.shape, name)
     on = mask_amodal[..., None]
     maps = np.concatenate([np.moveaxis(np.where(on, normals_front, 0.0), -1, 0),
                            np.moveaxis(np.where(on, normals_back, 0.0), -1, 0)]).astype(np.float32)
-    normals = window_source(lambda src: maps[(slice(None),) + src], 6, mask_amodal.shape, box, size, reach)
-    # window_source depends only on (box, size, reach, image size): both windows are the same pixels
-    assert (normals.x0, normals.y0, normals.factor) == (base.x0, base.y0, base.factor)
-    return CoarseSource(torch.cat([base.channels, normals.channels]), base.x0, base.y0, base.factor)
+    return window_source(lambda src: maps[(slice(None),) + src], 6, mask_amodal.shape, box, size, reach)
 
 
 def implicit_input(rgb: np.ndarray, mask_visible: np.ndarray, mask_amodal: np.ndarray, normals_front: np.ndarray,

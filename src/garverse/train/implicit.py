@@ -71,8 +71,8 @@ from garverse.geometry.sampling import sample_surface
 from garverse.io.config_dict import dataclass_to_dict
 from garverse.io.synth_items import FineItem, SynthIndex
 from garverse.models.coarse import CoarseSource, CropBox, sample_source
-from garverse.models.implicit import (NORMAL_CHANNELS, SDF_CHANNEL, CoarsePrior, ImplicitSurface, ImplicitSurfaceConfig, coarse_prior,
-                                      depth_reference_m, implicit_source, query_features)
+from garverse.models.implicit import (NORMAL_CHANNELS, SDF_CHANNEL, CoarsePrior, ImplicitSurface, ImplicitSurfaceConfig,
+                                      coarse_prior, depth_reference_m, implicit_source, normals_source, query_features)
 from garverse.models.normals import (LoadedNormalEstimator, load_normal_estimator, predict_normal_maps,
                                      shipped_normal_estimator)
 from garverse.train.coarse import CoarseAugment, augment_channels
@@ -315,9 +315,8 @@ def load_implicit_dataset(index: SynthIndex, split: Literal["train", "test"], ca
             predicted = None
             if normal_model is not None:
                 front, back = predict_normal_maps(normal_model, view.image, view.mask_visible, view.mask_amodal)
-                # the same window as the true maps: colour and masks are the view's, only the normals differ
-                predicted = implicit_source(view.image, view.mask_visible, view.mask_amodal, front, back, box, size,
-                                            augment.reach).channels[NORMAL_CHANNELS].half()
+                # through the same window as the true maps (colour and masks are the view's)
+                predicted = normals_source(view.mask_amodal, front, back, box, size, augment.reach).channels.half()
             records.append(ViewRecord(src, box, view.camera, depth_reference_m(view.camera, coarse.vertices),
                                       len(items), f"{cat}/{i:05d}/{vd}", predicted))
         if records:
