@@ -175,18 +175,15 @@ def run_implicit(args: argparse.Namespace) -> int:
 
     from garverse.train.implicit import IMPLICIT_PRESETS, train_implicit
 
-    presets, inputs = IMPLICIT_PRESETS, []
-    if args.normal_model is not None or args.predicted_normals is not None:
-        changes = {}
-        if args.normal_model is not None:
-            changes["normal_model"] = None if args.normal_model == "none" else args.normal_model
-            inputs += ["--normal-model", args.normal_model]
-            if changes["normal_model"] is None:
-                changes["predicted_normals"] = 0.0
-        if args.predicted_normals is not None:
-            changes["predicted_normals"] = args.predicted_normals
-            inputs += ["--predicted-normals", str(args.predicted_normals)]
-        presets = {k: dataclasses.replace(v, **changes) for k, v in presets.items()}  # ValueError: exit 2
+    changes, inputs = {}, []
+    if args.normal_model is not None:
+        none = args.normal_model == "none"
+        changes |= {"normal_model": None, "predicted_normals": 0.0} if none else {"normal_model": args.normal_model}
+        inputs += ["--normal-model", args.normal_model]
+    if args.predicted_normals is not None:
+        changes["predicted_normals"] = args.predicted_normals
+        inputs += ["--predicted-normals", str(args.predicted_normals)]
+    presets = {k: dataclasses.replace(v, **changes) for k, v in IMPLICIT_PRESETS.items()}  # ValueError: exit 2
     flags = [f for f, on in (("--no-coarse-prior", args.no_coarse_prior), ("--no-normals", args.no_normals)) if on]
     if args.no_coarse_prior or args.no_normals:
         presets = {k: dataclasses.replace(v, model=dataclasses.replace(

@@ -96,12 +96,16 @@ def load_normal_estimator(path: str | os.PathLike, device: str = "cpu") -> Loade
     return LoadedNormalEstimator(model, config, meta)
 
 
+#: The shipped normal estimator, relative to ``garverse/assets`` (``recon.fine.SHIPPED_FINE_MODELS``).
+SHIPPED_ASSET = "normals/normal_estimator.safetensors"
+
+
 def shipped_normal_estimator() -> Path:
-    """Where the shipped normal estimator lives (``assets/normals/normal_estimator.safetensors``, made
-    as its ``provenance.json`` says; it may be absent from an install)."""
+    """Where the shipped normal estimator lives (:data:`SHIPPED_ASSET`, made as its
+    ``provenance.json`` says; it may be absent from an install)."""
     from importlib import resources
 
-    return Path(str(resources.files("garverse"))) / "assets" / "normals" / "normal_estimator.safetensors"
+    return Path(str(resources.files("garverse"))) / "assets" / SHIPPED_ASSET
 
 
 def crop_maps_to_image(maps, box, image_hw: tuple[int, int]) -> np.ndarray:

@@ -48,6 +48,7 @@ from garverse.core.mesh import TriMesh
 from garverse.core.parallel import map_forked
 from garverse.models.boundary import BoundaryCurveConfig, LoadedBoundaryPredictor
 from garverse.models.implicit import LoadedImplicitSurface
+from garverse.models.normals import SHIPPED_ASSET as SHIPPED_NORMAL_ASSET
 from garverse.models.normals import LoadedNormalEstimator, crop_maps_to_image, predict_normal_maps
 
 log = logging.getLogger(__name__)
@@ -56,7 +57,7 @@ log = logging.getLogger(__name__)
 SHIPPED = "shipped"
 #: The three networks of the fine level: kind -> its shipped file under ``garverse/assets``.
 SHIPPED_FINE_MODELS: dict[str, str] = {
-    "normal": "normals/normal_estimator.safetensors",
+    "normal": SHIPPED_NORMAL_ASSET,
     "implicit": "implicit/implicit_surface.safetensors",
     "boundary": "boundary/boundary_predictor.safetensors",
 }

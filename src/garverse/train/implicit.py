@@ -253,8 +253,8 @@ class ImplicitDataset(torch.utils.data.Dataset):
         if p >= 1.0:
             return True
         # its own stream, so the other draws stay those of a run without predicted normals
-        return bool(np.random.default_rng([self.seed, self.epoch, i, 1]).random() < p) if rng is not None \
-            else bool(np.random.default_rng([self.seed, i, 1]).random() < p)
+        key = [self.seed, self.epoch, i, 1] if rng is not None else [self.seed, i, 1]
+        return bool(np.random.default_rng(key).random() < p)
 
     def __getitem__(self, i: int) -> dict:
         v, aug = self.views[i], self.augment
