@@ -44,7 +44,10 @@ The ablation networks are trained by ``garverse train implicit --no-coarse-prior
 
 Per category, medians over the test split's items and views (a table, then one JSON line per row):
 Chamfer (mm, mean of the two directions, and each direction), normal consistency, F-score @5 / 10 mm
-(``geometry.metrics.surface_metrics``, ``--samples`` a side, 100k by default); boundary IoU (the template's boundary
+(``geometry.metrics.surface_metrics``, ``--samples`` a side, 100k by default); ``vIoU``: the volumetric IoU of
+the hole-capped meshes (``geometry.metrics.volume_iou``), the "IoU" of the paper's Tables 1-3 (its §5 takes
+Chamfer, normal consistency and IoU from Mescheder et al. 2019; its Table 3's 69.8 vs 55.4 for the
+boundary predictor is this IoU of the final garments, not an IoU of the boundaries); boundary IoU (the template's boundary
 loops of the result against M_D's, tubes of 10 mm, ``geometry.metrics.boundary_iou``, as
 ``bench_coarse.py``); ``curve_biou``: the same for the boundary curves the registration was given
 (predicted, or M_P's loop where too few curve points were found); ``field_iou``: the boundary
@@ -105,7 +108,7 @@ TARGET_QUERY_SAVING = 10.0
 COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("CD mm", "chamfer_mm", "{:.2f}"), ("P>G", "p2g_mm", "{:.2f}"), ("G>P", "g2p_mm", "{:.2f}"),
     ("NC", "nc", "{:.3f}"), ("F@5", "f5", "{:.3f}"), ("F@10", "f10", "{:.3f}"),
-    ("bIoU", "boundary_iou", "{:.3f}"), ("curve", "curve_biou", "{:.3f}"), ("field", "field_iou", "{:.3f}"),
+    ("vIoU", "volume_iou", "{:.3f}"), ("bIoU", "boundary_iou", "{:.3f}"), ("curve", "curve_biou", "{:.3f}"), ("field", "field_iou", "{:.3f}"),
     ("sil", "silhouette_iou", "{:.3f}"), ("queries", "queries", "{:.0f}"), ("grid", "grid_max", "{:.0f}"),
     ("x grid", "x_grid", "{:.1f}"), ("x256", "x256", "{:.1f}"),
     ("total s", "t_total_s", "{:.1f}"))
@@ -118,16 +121,20 @@ def _score(pred, gt, gt_loops: list[np.ndarray], view, loops_of_pred: list[np.nd
     import torch
 
     from garverse.geometry.iou import mask_iou
-    from garverse.geometry.metrics import boundary_iou, surface_metrics
+    from garverse.geometry.metrics import boundary_iou, surface_metrics, volume_iou
     from garverse.render.soft_silhouette import hard_silhouette
 
     s = surface_metrics(pred, gt, num_samples)
+    try:  # the paper's IoU (§5, Mescheder et al. 2019): volumetric, of the hole-capped meshes
+        v_iou = volume_iou(pred, gt)
+    except ValueError:  # a mesh whose holes cannot be capped consistently
+        v_iou = float("nan")
     b_iou = (boundary_iou(loops_of_pred, gt_loops, radius_m=BOUNDARY_IOU_RADIUS_M) if loops_of_pred is not None
              else float("nan"))
     sil = np.asarray(hard_silhouette(torch.as_tensor(pred.vertices), pred.faces, view.camera))
     return {"chamfer_mm": s.chamfer_mm, "p2g_mm": s.chamfer_pred_to_gt_mm, "g2p_mm": s.chamfer_gt_to_pred_mm,
-            "nc": s.normal_consistency, "f5": s.fscore[5.0], "f10": s.fscore[10.0], "boundary_iou": b_iou,
-            "silhouette_iou": float(mask_iou(sil, view.mask_amodal))}
+            "nc": s.normal_consistency, "f5": s.fscore[5.0], "f10": s.fscore[10.0], "volume_iou": v_iou,
+            "boundary_iou": b_iou, "silhouette_iou": float(mask_iou(sil, view.mask_amodal))}
 
 
 def _score_curves(curves: dict[str, np.ndarray], gt_loops: list[np.ndarray]) -> float:

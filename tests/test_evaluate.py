@@ -40,6 +40,21 @@ def test_closest_points_match_brute_force_and_trimesh(rng):
     np.testing.assert_allclose(fast.distances, d_tm, atol=1e-6)
 
 
+def test_exact_closest_points_match_brute_force_in_float64(rng):
+    """``MeshProximity.closest_exact``: open3d's face, the point recomputed in float64 on it, equals
+    the brute-force oracle to round-off (the float32 query alone is ~1e-7 off)."""
+    from garverse.geometry.nearest import MeshProximity
+
+    m = sphere_mesh(0.3, subdivisions=2)
+    q = np.vstack([rng.normal(size=(300, 3)) * 0.4, m.vertices[:20] * 1.001, m.vertices[:20] * 0.999])
+    exact = MeshProximity(m.vertices, m.faces).closest_exact(q)
+    slow = closest_points_brute_force(m.vertices, m.faces, q)
+    np.testing.assert_allclose(exact.distances, slow.distances, atol=1e-12, rtol=0)
+    # (beside a vertex, points inside are as near several faces: the distance is unique, the point not)
+    np.testing.assert_allclose(exact.points[:300], slow.points[:300], atol=1e-12, rtol=0)
+    np.testing.assert_allclose(np.linalg.norm(exact.points - q, axis=1), exact.distances, atol=1e-15)
+
+
 def test_parallel_planes_hand_computed():
     a = plane_patch(1.0, 8, z_m=0.0)
     b = plane_patch(1.0, 5, z_m=0.007)  # 7 mm apart, different tessellation

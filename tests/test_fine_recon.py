@@ -119,15 +119,20 @@ def test_quick_registration_preset_shortens_the_category_schedule():
 
 @pytest.mark.parametrize("category", ["dress", "pant", "top"])
 def test_refine_registration_preset_starts_in_place(category):
-    from garverse.register.curve_targets import REFINE_MAX_STIFFNESS, registration_preset
+    from garverse.register.curve_targets import (REFINE_MAX_LINEAR_ITERATIONS, REFINE_MAX_STIFFNESS,
+                                                 registration_preset)
 
     full, refine = registration_preset(category, "full"), registration_preset(category, "refine")
     assert refine.prealign == "none" and full.prealign != "none"
-    assert refine.boundary.num_iterations == full.boundary.num_iterations // 2
-    # the soft tail of the category's own schedule, in its order
-    want = tuple(s for s in full.nicp.stages if s.stiffness <= REFINE_MAX_STIFFNESS)
-    assert refine.nicp.stages == want and 0 < len(want) < len(full.nicp.stages)
-    assert refine.nicp.polish_iterations == full.nicp.polish_iterations
+    assert refine.boundary.num_iterations == full.boundary.num_iterations // 4
+    # the soft tail of the category's own schedule, in its order, each stage's iterations capped
+    want = [s for s in full.nicp.stages if s.stiffness <= REFINE_MAX_STIFFNESS]
+    assert 0 < len(want) < len(full.nicp.stages) and len(refine.nicp.stages) == len(want)
+    for got, s in zip(refine.nicp.stages, want):
+        assert got.max_iterations == min(s.max_iterations, REFINE_MAX_LINEAR_ITERATIONS)
+        assert (got.stiffness, got.landmark_weight, got.edge_weight, got.tolerance) == \
+            (s.stiffness, s.landmark_weight, s.edge_weight, s.tolerance)
+    assert refine.nicp.polish_iterations == full.nicp.polish_iterations // 2 > 0
 
 
 # --- smoke networks on a mini-synthesis view --------------------------------------------------------

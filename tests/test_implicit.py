@@ -23,7 +23,7 @@ from garverse.models.implicit import (NORMAL_CHANNELS, NUM_INPUT_CHANNELS, NUM_P
                                       load_implicit_surface, point_scale_m, query_features, query_occupancy,
                                       sample_features)
 from garverse.recon.fine_surface import (band_occupancy, band_occupancy_reference, extract_band_surface, worn_on_body,
-                                         extract_surface)
+                                         extract_surface, grid_signed_distance)
 from garverse.train.implicit import (IMPLICIT_PRESETS, ImplicitSampling, implicit_loss, implicit_metrics,
                                      load_implicit_dataset, occupancy_iou, sample_query_points, train_implicit)
 
@@ -204,6 +204,34 @@ def test_band_occupancy_equals_its_per_voxel_oracle():
         assert fast.occupancy.shape == slow.occupancy.shape
         np.testing.assert_allclose(fast.occupancy, slow.occupancy, atol=1e-12, rtol=0)
         assert fast.num_queries == slow.num_queries
+
+
+def test_grid_signs_by_region_equal_the_per_point_winding_numbers(monkeypatch):
+    """``grid_signed_distance`` on a closed, self-intersecting soup (two overlapping spheres: winding
+    number 2 where they overlap) equals ``capped_signed_distance`` voxel by voxel, and asks the
+    winding number of a small part of the voxels."""
+    import garverse.recon.fine_surface as fs
+    from garverse.models.implicit import capped_signed_distance
+
+    a, b = _sphere(0.2, 3), _sphere(0.15, 3)
+    soup = TriMesh(np.vstack([a.vertices, b.vertices + [0.22, 0.0, 0.0]]),
+                   np.vstack([a.faces, b.faces + len(a.vertices)]))
+    voxel = 0.01
+    origin = np.array([-0.3, -0.25, -0.25])
+    ijk = np.indices((63, 51, 51)).reshape(3, -1).T
+    p = origin + ijk * voxel
+    d_ref, c_ref = capped_signed_distance(p, soup)
+    band = np.flatnonzero(np.abs(d_ref) < 0.06)  # a band, as the fine level asks (holes in the grid)
+    asked = []
+    real = fs.winding_inside
+    monkeypatch.setattr(fs, "winding_inside", lambda q, m: asked.append(len(q)) or real(q, m))
+    d, c = grid_signed_distance(p[band], ijk[band], soup)
+    np.testing.assert_array_equal(np.sign(d), np.sign(d_ref[band]))
+    np.testing.assert_allclose(d, d_ref[band], atol=1e-12, rtol=0)
+    np.testing.assert_allclose(c, c_ref[band], atol=1e-12, rtol=0)
+    assert (d < 0).any() and (d > 0).any() and (d_ref[band][np.linalg.norm(p[band] - [0.16, 0, 0], axis=1) < 0.02]
+                                                 < 0).all()  # the overlap is inside
+    assert sum(asked) < 0.1 * len(band)
 
 
 def test_narrow_band_extraction_recovers_a_sphere_with_fewer_queries():

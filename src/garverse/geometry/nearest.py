@@ -52,6 +52,18 @@ class MeshProximity:
         fid = ans["primitive_ids"].numpy().astype(np.int64)
         return ClosestPoints(c, fid, np.linalg.norm(q - c, axis=1), self._face_normals[fid])
 
+    def closest_exact(self, points: np.ndarray) -> ClosestPoints:
+        """:meth:`closest` with each closest point recomputed in float64 on the face open3d found
+        (:func:`_closest_on_triangles`, row by row): exact up to which of two faces closer to each
+        other than open3d's float32 round-off (~1e-7 of the scene) is taken, a difference in
+        distance of that order. Three times faster than libigl's ``point_mesh_squared_distance`` on
+        the capped coarse garments of the fine level (session 16), with its float64 precision."""
+        q = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        fid = self.closest(q).face_indices
+        tri = self.vertices[self.faces[fid]]
+        c = _closest_on_triangles(q, tri[:, 0], tri[:, 1], tri[:, 2])
+        return ClosestPoints(c, fid, np.linalg.norm(q - c, axis=1), self._face_normals[fid])
+
 
 def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> ClosestPoints:
     return MeshProximity(vertices, faces).closest(points)
@@ -59,7 +71,8 @@ def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) 
 
 def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """Closest point to p on each triangle (a, b, c); Ericson, Real-Time Collision Detection §5.1.5.
-    p: (3,), a/b/c: (T, 3). Returns (T, 3)."""
+    p: (3,) (one point, every triangle) or (T, 3) (row t's point on triangle t), a/b/c: (T, 3).
+    Returns (T, 3)."""
     ab, ac, ap = b - a, c - a, p - a
     d1, d2 = (ab * ap).sum(1), (ac * ap).sum(1)
     bp = p - b

@@ -18,9 +18,13 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray, normalize: bool = True
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V, 3) unit vertex normals, area-weighted average of incident face normals."""
     fn = face_normals(vertices, faces, normalize=False)
-    vn = np.zeros((len(vertices), 3))
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
+    f = np.asarray(faces, dtype=np.int64)
+    n = len(vertices)
+    # one bincount per coordinate over the corners in (corner, face) order: the sums np.add.at
+    # made corner by corner, in the same order (so the same floats), several times faster
+    idx = f.T.ravel()
+    vn = np.stack([np.bincount(idx, np.tile(fn[:, c], 3), minlength=n) for c in range(3)], axis=1) if n else \
+        np.zeros((0, 3))
     return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-20)
 
 

@@ -14,17 +14,27 @@ def directed_edges(faces: np.ndarray) -> np.ndarray:
     return np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=0)
 
 
-def unique_edges(faces: np.ndarray) -> np.ndarray:
-    """(E, 2) undirected edges, each once, sorted (min, max)."""
+def _sorted_edge_keys(faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """(3F,) int64 keys min * n + max of the faces' undirected edges, n = 1 + the largest index:
+    ordering the keys orders the edges lexicographically (as ``np.unique(axis=0)`` would, which
+    sorts rows as structured values, several times slower)."""
     e = np.sort(directed_edges(faces), axis=1)
-    return np.unique(e, axis=0)
+    n = int(e.max()) + 1 if len(e) else 1
+    return e[:, 0] * n + e[:, 1], n
+
+
+def unique_edges(faces: np.ndarray) -> np.ndarray:
+    """(E, 2) undirected edges, each once, sorted (min, max), in lexicographic order."""
+    keys, n = _sorted_edge_keys(faces)
+    u = np.unique(keys)
+    return np.stack([u // n, u % n], axis=1)
 
 
 def edge_face_counts(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Undirected edges and how many faces use each (1 = boundary, 2 = interior, >2 = non-manifold)."""
-    e = np.sort(directed_edges(faces), axis=1)
-    edges, counts = np.unique(e, axis=0, return_counts=True)
-    return edges, counts
+    keys, n = _sorted_edge_keys(faces)
+    u, counts = np.unique(keys, return_counts=True)
+    return np.stack([u // n, u % n], axis=1), counts
 
 
 def is_edge_manifold(faces: np.ndarray) -> bool:

@@ -196,23 +196,45 @@ class CoarsePrior:
 def capped_signed_distance(points_world: np.ndarray, closed_mesh: TriMesh) -> tuple[np.ndarray, np.ndarray]:
     """((N,) signed distance, (N, 3) closest points) of points to a *closed* mesh, outside positive.
 
-    The distance is libigl's exact point-to-triangle distance (AABB tree, float64); the sign is
-    the fast winding number's (> 0.5 inside, Jacobson et al. 2013), which stays right where a
-    posed garment intersects itself a little and a pseudo-normal sign would flip. (Not
-    ``igl.signed_distance`` with a winding-number sign: it scales the distance by ``1 - 2 w``, so
-    the fast winding number's approximation error shows in the magnitude, ~1e-4 relative.)
+    The distance is the exact point-to-triangle distance in float64 on the face an Embree BVH
+    finds (``geometry.nearest.MeshProximity.closest_exact``; libigl's AABB query gave the same
+    distances three times slower); the sign is the fast winding number's (> 0.5 inside, Jacobson
+    et al. 2013), which stays right where a posed garment intersects itself a little and a
+    pseudo-normal sign would flip (:func:`unsigned_distance` and :func:`winding_inside`, the two
+    halves). (Not ``igl.signed_distance`` with a winding-number sign: it scales the distance by
+    ``1 - 2 w``, so the fast winding number's approximation error shows in the magnitude, ~1e-4
+    relative.)
     """
+    distance, closest = unsigned_distance(points_world, closed_mesh)
+    if len(distance) == 0:
+        return distance, closest
+    inside = winding_inside(points_world, closed_mesh)
+    return np.where(inside, -distance, distance), closest
+
+
+def unsigned_distance(points_world: np.ndarray, mesh: TriMesh) -> tuple[np.ndarray, np.ndarray]:
+    """((N,) distance, (N, 3) closest points) of points to a mesh's triangles, float64 (the
+    magnitude of :func:`capped_signed_distance`)."""
+    from garverse.geometry.nearest import MeshProximity
+
+    q = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    if len(q) == 0:
+        return np.zeros(0), np.zeros((0, 3))
+    c = MeshProximity(mesh.vertices, mesh.faces).closest_exact(q)
+    return c.distances, c.points
+
+
+def winding_inside(points_world: np.ndarray, closed_mesh: TriMesh) -> np.ndarray:
+    """(N,) bool: the fast winding number of the closed mesh > 0.5 at each point (the sign of
+    :func:`capped_signed_distance`)."""
     import igl
 
     q = np.ascontiguousarray(points_world, dtype=np.float64).reshape(-1, 3)
     if len(q) == 0:
-        return np.zeros(0), np.zeros((0, 3))
+        return np.zeros(0, dtype=bool)
     v = np.ascontiguousarray(closed_mesh.vertices, dtype=np.float64)
     f = np.ascontiguousarray(closed_mesh.faces, dtype=np.int64)
-    d2, _, closest = igl.point_mesh_squared_distance(q, v, f)
-    inside = np.asarray(igl.fast_winding_number(v, f, q)) > WINDING_INSIDE_THRESHOLD
-    distance = np.sqrt(np.maximum(np.asarray(d2, dtype=np.float64), 0.0))
-    return np.where(inside, -distance, distance), np.asarray(closest, dtype=np.float64)
+    return np.asarray(igl.fast_winding_number(v, f, q)) > WINDING_INSIDE_THRESHOLD
 
 
 def coarse_prior(points_world: np.ndarray, coarse_mesh: TriMesh, is_closed: bool = False) -> CoarsePrior:

@@ -413,26 +413,27 @@ def refine_person(rec, config: FineConfig, register: Registrar | None, workers: 
     bone_t = torch.as_tensor(rec.bone_transforms, dtype=torch.float64)[None]
     body_mesh = TriMesh(rec.body_vertices_posed, body_faces)
 
-    def refine(g) -> tuple[FineGarment | None, str | None]:
+    def refine(g) -> tuple[FineGarment | None, str | None, np.ndarray | None]:
         try:
-            return refine_garment(res.image.rgb, res.masks.for_category(g.guess.category, g.guess.region),
+            fine = refine_garment(res.image.rgb, res.masks.for_category(g.guess.category, g.guess.region),
                                   res.fit.camera, TriMesh(g.vertices_posed, g.faces), g.guess.category, models,
-                                  config, body_mesh), None
+                                  config, body_mesh)
         except ValueError as exc:
-            return None, str(exc)
+            return None, str(exc), None
+        # lifted out of the body here, in the garment's own process: it needs no other garment
+        return fine, None, resolve_collisions(fine.mesh.vertices, rec.body_vertices_posed, body_faces, faces=g.faces)
 
     # the garments are refined independently (each on its own core), then layered in order
     t = time.perf_counter()
     refined = map_forked(refine, rec.garments, workers, preload=WORKER_IMPORTS)
     timings["fine.garments_wall"] = time.perf_counter() - t
-    # refined garments are lifted out of the body, then worn in order over the others' final meshes
+    # refined garments (out of the body) are worn in order over the others' final meshes
     t = time.perf_counter()
-    meshes = [resolve_collisions(fine.mesh.vertices, rec.body_vertices_posed, body_faces, faces=g.faces)
-              if fine is not None else g.vertices_posed for g, (fine, _) in zip(rec.garments, refined)]
+    meshes = [lifted if fine is not None else g.vertices_posed for g, (fine, _, lifted) in zip(rec.garments, refined)]
     meshes = wear_in_order(meshes, [g.faces for g in rec.garments], layering)
     timings["fine.layering"] = time.perf_counter() - t
     garments = []
-    for g, posed, (fine, reason) in zip(rec.garments, meshes, refined):
+    for g, posed, (fine, reason, _) in zip(rec.garments, meshes, refined):
         t = time.perf_counter()
         rest = inverse_lbs(torch.as_tensor(posed)[None], torch.as_tensor(g.skin_weights), bone_t)[0].numpy()
         if fine is None:  # stays coarse (laid over the fine garments under it)

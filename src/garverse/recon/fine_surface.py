@@ -38,7 +38,7 @@ import numpy as np
 from garverse.core.mesh import TriMesh
 from garverse.geometry.closing import cap_holes
 from garverse.models.implicit import (CoarsePrior, ImplicitSurface, ImplicitView, capped_signed_distance,
-                                      query_occupancy)
+                                      query_occupancy, unsigned_distance, winding_inside)
 
 #: Padding (m) of a dense grid (``band_m`` infinite) beyond the coarse garment's box.
 DENSE_PADDING_M = 0.05
@@ -113,7 +113,7 @@ def _cull(first: np.ndarray, size: int, n: np.ndarray, origin: np.ndarray, voxel
     """(signed distance at each cell's centre, far (K,) bool): a far cell (|d| > band_m + r) has
     all its voxels outside the band and on its centre's side of M_P (module docstring)."""
     centre, radius = _cell_bounds(first, size, n, origin, voxel_m)
-    sdf, _ = capped_signed_distance(centre, closed)
+    sdf, _ = grid_signed_distance(centre, first // size, closed)
     return sdf, np.abs(sdf) > band_m + radius
 
 
@@ -121,6 +121,62 @@ def _cell_voxels(first: np.ndarray, size: int, n: np.ndarray) -> tuple[np.ndarra
     """((K * size³, 3) voxel indices of the cells, cell-major; (K * size³,) bool: inside the grid)."""
     idx = (first[:, None, :] + np.indices((size,) * 3).reshape(3, -1).T[None]).reshape(-1, 3)
     return idx, (idx < n).all(1)
+
+
+#: Two lattice neighbours are on one side of the surface when their distances to it sum to more
+#: than the segment between them plus this (metres): the distances' round-off, with room to spare.
+SAME_SIDE_SLACK_M = 1e-6
+
+
+def grid_signed_distance(points: np.ndarray, lattice: np.ndarray, closed: TriMesh) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~garverse.models.implicit.capped_signed_distance` of (K, 3) ``points`` (world) to a
+    closed mesh, the points being the nodes of a lattice (``lattice``: their (K, 3) int indices:
+    voxel centres, or cell centres), with the winding number asked once per region instead of once
+    per point.
+
+    Two lattice neighbours whose distances to the surface sum to more than the length of the
+    segment between them lie on one side of it (were the segment to cross the surface at x, their
+    distances would be at most their distances to x, which sum to its length), and the winding
+    number of a closed mesh is constant off its surface (it jumps only across it). So the points
+    split into the connected components of such pairs, and each component takes the sign of the
+    winding number at its point farthest from the surface. On the fine level's bands only the
+    voxels within about a fifth of a voxel of the surface stay alone: the winding numbers, the most
+    expensive half of the prior (4 s of every 6.5 s for 200k points by a capped coarse coat), drop
+    by an order of magnitude. No library does this (libigl and open3d answer point by point),
+    hence this. Tested equal to the per-point signs (also through ``band_occupancy_reference``)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    ijk = np.asarray(lattice, dtype=np.int64).reshape(-1, 3)
+    dist, closest = unsigned_distance(p, closed)
+    n = len(p)
+    if n == 0:
+        return dist, closest
+    lo = ijk.min(0)
+    span = ijk.max(0) - lo + 2
+    key = np.ravel_multi_index((ijk - lo).T, span)
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    rows, cols = [], []
+    for axis in range(3):
+        nb = ijk - lo
+        nb[:, axis] += 1
+        nkey = np.ravel_multi_index(nb.T, span)
+        pos = np.minimum(np.searchsorted(sorted_key, nkey), n - 1)
+        hit = np.flatnonzero(sorted_key[pos] == nkey)
+        j = order[pos[hit]]
+        length = np.linalg.norm(p[hit] - p[j], axis=1)
+        safe = dist[hit] + dist[j] > length + SAME_SIDE_SLACK_M
+        rows.append(hit[safe])
+        cols.append(j[safe])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r)), (r, c)), shape=(n, n)).tocsr()
+    _, label = connected_components(graph, directed=False)
+    by_label = np.lexsort((-dist, label))  # each region's farthest point first
+    first = by_label[np.r_[True, label[by_label][1:] != label[by_label][:-1]]]
+    inside = winding_inside(p[first], closed)[label]  # labels are 0..K-1, ``first`` in label order
+    return np.where(inside, -dist, dist), closest
 
 
 def band_occupancy(occupancy_fn: OccupancyFn, coarse_mesh: TriMesh, band_m: float, voxel_m: float,
@@ -143,7 +199,7 @@ def band_occupancy(occupancy_fn: OccupancyFn, coarse_mesh: TriMesh, band_m: floa
         for start in range(0, len(idx), chunk_points):
             ijk = idx[start:start + chunk_points]
             p = origin + ijk * voxel_m
-            sdf, closest = capped_signed_distance(p, closed)
+            sdf, closest = grid_signed_distance(p, ijk, closed)
             value = (sdf < 0).astype(np.float64)
             near = np.abs(sdf) <= band_m
             if near.any():
@@ -263,5 +319,7 @@ def extract_surface(model: ImplicitSurface, view: ImplicitView, coarse_mesh: Tri
 
     if body is not None:
         occupancy_fn = worn_on_body(occupancy_fn, body)
+    # ``chunk_points`` bounds the network's batches; the band's distances go in larger chunks (its
+    # default), so that the signs' regions (``grid_signed_distance``) span more of the band
     return extract_band_surface(occupancy_fn, coarse_mesh, band_m, voxel_m, padding_m=padding_m,
-                                block_voxels=block_voxels, level=level, chunk_points=chunk_points)
+                                block_voxels=block_voxels, level=level)

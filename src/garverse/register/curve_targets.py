@@ -21,12 +21,18 @@ from garverse.register.pipeline import RegistrationResult, register_garment
 #: (tests and previews: a few times faster, looser); ``"refine"`` for a start that is already in
 #: place, as the fine level's posed coarse garment M_P on its own implicit surface M_I: no
 #: pre-alignment (its similarity and second strip fit are there to bring a template into place),
-#: half the strip fit's steps, and only the schedule's stiffness stages at or below
+#: a quarter of the strip fit's steps, only the schedule's stiffness stages at or below
 #: :data:`REFINE_MAX_STIFFNESS` (the stiff first stages keep a far template from folding before the
-#: landmarks pull it, which a start a few cm from its target does not need).
+#: landmarks pull it, which a start a few cm from its target does not need), at most
+#: :data:`REFINE_MAX_LINEAR_ITERATIONS` linear iterations each, and half the polish.
+#: (Session 16, ``bench_fine.py --limit 3``: halving the strip steps and the polish, or a quarter of
+#: the steps and a quarter of the polish, or 3 linear iterations, each changed the median fine
+#: Chamfer by at most 0.16 mm and NC by at most 0.004 in every category, and cut 1-2 s a garment.)
 RegistrationPreset = Literal["full", "quick", "refine"]
 #: The stiffest NICP stage the ``"refine"`` preset keeps.
 REFINE_MAX_STIFFNESS = 8.0
+#: The ``"refine"`` preset's cap on each stage's linear iterations.
+REFINE_MAX_LINEAR_ITERATIONS = 3
 
 
 def registration_preset(category: Category | str, preset: RegistrationPreset = "full") -> RegistrationConfig:
@@ -38,10 +44,11 @@ def registration_preset(category: Category | str, preset: RegistrationPreset = "
         raise ValueError(f"unknown registration preset {preset!r} (expected one of {get_args(RegistrationPreset)})")
     b, n = base.boundary, base.nicp
     if preset == "refine":
-        kept = tuple(s for s in n.stages if s.stiffness <= REFINE_MAX_STIFFNESS) or n.stages[-1:]
+        kept = tuple(dataclasses.replace(s, max_iterations=min(s.max_iterations, REFINE_MAX_LINEAR_ITERATIONS))
+                     for s in n.stages if s.stiffness <= REFINE_MAX_STIFFNESS) or n.stages[-1:]
         return dataclasses.replace(base, prealign="none",
-                                   boundary=dataclasses.replace(b, num_iterations=max(1, b.num_iterations // 2)),
-                                   nicp=dataclasses.replace(n, stages=kept))
+                                   boundary=dataclasses.replace(b, num_iterations=max(1, b.num_iterations // 4)),
+                                   nicp=dataclasses.replace(n, stages=kept, polish_iterations=n.polish_iterations // 2))
     stages = tuple(dataclasses.replace(s, max_iterations=min(s.max_iterations, 3)) for s in n.stages)
     return dataclasses.replace(base, boundary=dataclasses.replace(b, num_iterations=max(1, b.num_iterations // 3)),
                                nicp=dataclasses.replace(n, stages=stages, polish_iterations=n.polish_iterations // 4))
@@ -58,4 +65,4 @@ def register_to_curves(coarse: TriMesh, boundaries: Sequence[BoundaryLoop], targ
     return register_garment(coarse, target, targets, registration_preset(category, preset), boundaries)
 
 
-__all__ = ["REFINE_MAX_STIFFNESS", "RegistrationPreset", "register_to_curves", "registration_preset"]
+__all__ = ["REFINE_MAX_LINEAR_ITERATIONS", "REFINE_MAX_STIFFNESS", "RegistrationPreset", "register_to_curves", "registration_preset"]
