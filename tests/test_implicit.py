@@ -223,8 +223,8 @@ def test_grid_signs_by_region_equal_the_per_point_winding_numbers(monkeypatch):
     d_ref, c_ref = capped_signed_distance(p, soup)
     band = np.flatnonzero(np.abs(d_ref) < 0.06)  # a band, as the fine level asks (holes in the grid)
     asked = []
-    real = fs.winding_inside
-    monkeypatch.setattr(fs, "winding_inside", lambda q, m: asked.append(len(q)) or real(q, m))
+    real = fs.inside_mask
+    monkeypatch.setattr(fs, "inside_mask", lambda q, v, f: asked.append(len(q)) or real(q, v, f))
     d, c = grid_signed_distance(p[band], ijk[band], soup)
     np.testing.assert_array_equal(np.sign(d), np.sign(d_ref[band]))
     np.testing.assert_allclose(d, d_ref[band], atol=1e-12, rtol=0)

@@ -65,7 +65,7 @@ from torch.nn import functional as F
 from garverse.core.camera import PerspectiveCamera
 from garverse.core.mesh import TriMesh
 from garverse.geometry.closing import cap_holes
-from garverse.geometry.collision import WINDING_INSIDE_THRESHOLD
+from garverse.geometry.collision import inside_mask
 from garverse.geometry.projection import camera_tensors, project_points
 from garverse.models.coarse import (DEFAULT_CROP_MARGIN, CoarseSource, CropBox, coarse_source, crop_box,
                                     sample_source, window_source)
@@ -200,15 +200,16 @@ def capped_signed_distance(points_world: np.ndarray, closed_mesh: TriMesh) -> tu
     finds (``geometry.nearest.MeshProximity.closest_exact``; libigl's AABB query gave the same
     distances three times slower); the sign is the fast winding number's (> 0.5 inside, Jacobson
     et al. 2013), which stays right where a posed garment intersects itself a little and a
-    pseudo-normal sign would flip (:func:`unsigned_distance` and :func:`winding_inside`, the two
-    halves). (Not ``igl.signed_distance`` with a winding-number sign: it scales the distance by
+    pseudo-normal sign would flip (:func:`unsigned_distance` and ``geometry.collision.inside_mask``,
+    the two halves). (Not ``igl.signed_distance`` with a winding-number sign: it scales the distance by
     ``1 - 2 w``, so the fast winding number's approximation error shows in the magnitude, ~1e-4
     relative.)
     """
     distance, closest = unsigned_distance(points_world, closed_mesh)
     if len(distance) == 0:
         return distance, closest
-    inside = winding_inside(points_world, closed_mesh)
+    inside = inside_mask(np.asarray(points_world, dtype=np.float64).reshape(-1, 3), closed_mesh.vertices,
+                         closed_mesh.faces)
     return np.where(inside, -distance, distance), closest
 
 
@@ -222,19 +223,6 @@ def unsigned_distance(points_world: np.ndarray, mesh: TriMesh) -> tuple[np.ndarr
         return np.zeros(0), np.zeros((0, 3))
     c = MeshProximity(mesh.vertices, mesh.faces).closest_exact(q)
     return c.distances, c.points
-
-
-def winding_inside(points_world: np.ndarray, closed_mesh: TriMesh) -> np.ndarray:
-    """(N,) bool: the fast winding number of the closed mesh > 0.5 at each point (the sign of
-    :func:`capped_signed_distance`)."""
-    import igl
-
-    q = np.ascontiguousarray(points_world, dtype=np.float64).reshape(-1, 3)
-    if len(q) == 0:
-        return np.zeros(0, dtype=bool)
-    v = np.ascontiguousarray(closed_mesh.vertices, dtype=np.float64)
-    f = np.ascontiguousarray(closed_mesh.faces, dtype=np.int64)
-    return np.asarray(igl.fast_winding_number(v, f, q)) > WINDING_INSIDE_THRESHOLD
 
 
 def coarse_prior(points_world: np.ndarray, coarse_mesh: TriMesh, is_closed: bool = False) -> CoarsePrior:

@@ -36,9 +36,10 @@ from typing import Callable
 import numpy as np
 
 from garverse.core.mesh import TriMesh
+from garverse.geometry.collision import inside_mask
 from garverse.geometry.closing import cap_holes
 from garverse.models.implicit import (CoarsePrior, ImplicitSurface, ImplicitView, capped_signed_distance,
-                                      query_occupancy, unsigned_distance, winding_inside)
+                                      query_occupancy, unsigned_distance)
 
 #: Padding (m) of a dense grid (``band_m`` infinite) beyond the coarse garment's box.
 DENSE_PADDING_M = 0.05
@@ -175,7 +176,7 @@ def grid_signed_distance(points: np.ndarray, lattice: np.ndarray, closed: TriMes
     _, label = connected_components(graph, directed=False)
     by_label = np.lexsort((-dist, label))  # each region's farthest point first
     first = by_label[np.r_[True, label[by_label][1:] != label[by_label][:-1]]]
-    inside = winding_inside(p[first], closed)[label]  # labels are 0..K-1, ``first`` in label order
+    inside = inside_mask(p[first], closed.vertices, closed.faces)[label]  # labels 0..K-1, ``first`` in their order
     return np.where(inside, -dist, dist), closest
 
 
@@ -283,8 +284,6 @@ def worn_on_body(occupancy_fn: OccupancyFn, body: TriMesh) -> OccupancyFn:
     into the shoulders and lost short sleeves (the registration then pulled the sleeves onto the
     arms as frills). Only the points inside M_P that the network does not already call certainly
     inside (occupancy < 1) are tested against the body."""
-    from garverse.geometry.collision import inside_mask
-
     bv, bf = np.asarray(body.vertices, dtype=np.float64), np.asarray(body.faces, dtype=np.int64)
 
     def fn(points: np.ndarray, prior: CoarsePrior) -> np.ndarray:
