@@ -24,8 +24,9 @@ from garverse.models.implicit import (NORMAL_CHANNELS, NUM_INPUT_CHANNELS, NUM_P
                                       sample_features)
 from garverse.recon.fine_surface import (band_occupancy, band_occupancy_reference, extract_band_surface, worn_on_body,
                                          extract_surface, grid_signed_distance)
-from garverse.train.implicit import (IMPLICIT_PRESETS, ImplicitSampling, implicit_loss, implicit_metrics,
-                                     load_implicit_dataset, occupancy_iou, sample_query_points, train_implicit)
+from garverse.train.implicit import (IMPLICIT_PRESETS, ImplicitSampling, ImplicitTrainConfig, implicit_loss,
+                                     implicit_metrics, load_implicit_dataset, mirror_implicit_sample, occupancy_iou,
+                                     sample_query_points, train_implicit)
 
 SMOKE = IMPLICIT_PRESETS["smoke"]
 #: Geometric tolerances (m): float32 / facet round-off, and the icosphere's facet error (subdivision
@@ -97,6 +98,37 @@ def test_projection_matches_the_numpy_camera_and_rotates_the_offsets():
     np.testing.assert_allclose(q[:, 2], (z - 3.0) / h, atol=ATOL_POINT)
     np.testing.assert_allclose(q[:, 3], prior.signed_distance_m / h, atol=ATOL_POINT)
     np.testing.assert_allclose(q[:, 4:7], prior.offset_world @ cam.world_to_camera[:3, :3].T / h, atol=ATOL_POINT)
+
+
+def test_mirror_is_the_reflection_of_the_scene_in_the_camera_plane():
+    """Oracle: the points' channels of the scene reflected in the plane through the camera centre and
+    the crop's centre column (here the principal point's) are the mirrored sample's; the image is
+    flipped with the normals' x negated (hand-computed)."""
+    cam = _front_camera()
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-0.3, 0.3, (40, 3))
+    prior = CoarsePrior(rng.normal(size=40) * 0.01, rng.normal(size=(40, 3)) * 0.01)
+    side = 50.0
+    box = CropBox(cam.cx - side / 2, 7.0, side)
+    x_axis = cam.world_to_camera[0, :3]  # the camera's x in world coordinates
+    eye = cam.center_world
+    p_m = p - 2.0 * ((p - eye) @ x_axis)[:, None] * x_axis
+    prior_m = CoarsePrior(prior.signed_distance_m, prior.offset_world - 2.0 * (prior.offset_world @ x_axis)[:, None]
+                          * x_axis)
+    q = query_features(p, cam, box, 3.0, prior)
+    image = torch.rand(NUM_INPUT_CHANNELS, 8, 8, generator=torch.Generator().manual_seed(0))
+    m_image, m_points = mirror_implicit_sample(image, q)
+    torch.testing.assert_close(m_points, query_features(p_m, cam, box, 3.0, prior_m), atol=ATOL_POINT, rtol=0)
+    x_channels = [5, 8]  # front_x, back_x
+    for j in range(8):
+        keep = [c for c in range(NUM_INPUT_CHANNELS) if c not in x_channels]
+        torch.testing.assert_close(m_image[keep, :, j], image[keep, :, 7 - j])
+        torch.testing.assert_close(m_image[x_channels, :, j], -image[x_channels, :, 7 - j])
+    back = mirror_implicit_sample(m_image, m_points)
+    torch.testing.assert_close(back[0], image)
+    torch.testing.assert_close(back[1], q)
+    with pytest.raises(ValueError, match="mirror_probability"):
+        ImplicitTrainConfig(mirror_probability=-0.1)
 
 
 def test_image_crop_and_point_sampling_line_up():
@@ -382,6 +414,42 @@ def test_samples_line_up_with_the_view(mini_synth_run):
     m = implicit_metrics(ImplicitSurface(SMOKE.model).eval(), ds)
     assert m["occupancy_iou"] == pytest.approx(m["coarse_prior_iou"], abs=1e-9)
     assert 0.0 < m["coarse_prior_iou"] <= 1.0
+
+
+@pytest.mark.slow
+def test_training_samples_are_mirrored_with_their_probability(mini_synth_run):
+    import dataclasses
+
+    root, _ = mini_synth_run
+    index = read_synth_index(root)
+    cat = index.categories[0]
+    still = dataclasses.replace(SMOKE.augment, box_shift=0.0, box_scale=(1.0, 1.0), brightness=(1.0, 1.0),
+                                contrast=(1.0, 1.0), saturation=(1.0, 1.0), noise_std=0.0, mask_morph_prob=0.0)
+    plain = load_implicit_dataset(index, "train", (cat,), SMOKE.model, SMOKE.sampling, still, 0)
+    always = load_implicit_dataset(index, "train", (cat,), SMOKE.model, SMOKE.sampling, still, 0,
+                                   mirror_probability=1.0)
+    half = load_implicit_dataset(index, "train", (cat,), SMOKE.model, SMOKE.sampling, still, 0,
+                                 mirror_probability=0.5)
+    assert len(plain) >= 1
+    mirrored = 0
+    for epoch in range(8):
+        for ds in (plain, always, half):
+            ds.set_epoch(epoch)
+        a, b, c = plain[0], always[0], half[0]
+        mi, mp = mirror_implicit_sample(a["image"], a["points"])
+        torch.testing.assert_close(b["image"], mi)
+        torch.testing.assert_close(b["points"], mp)
+        torch.testing.assert_close(b["occupancy"], a["occupancy"])
+        if torch.equal(c["points"], mp):
+            mirrored += 1
+        else:
+            torch.testing.assert_close(c["points"], a["points"])
+    assert 0 < mirrored < 8  # seeded: some epochs mirror, some do not
+    off = load_implicit_dataset(index, "test", (cat,), SMOKE.model, SMOKE.sampling,
+                                dataclasses.replace(still, enabled=False), 0, mirror_probability=1.0)
+    plain_val = load_implicit_dataset(index, "test", (cat,), SMOKE.model, SMOKE.sampling,
+                                      dataclasses.replace(still, enabled=False), 0)
+    torch.testing.assert_close(off[0]["points"], plain_val[0]["points"])  # validation is never mirrored
 
 
 @pytest.mark.slow

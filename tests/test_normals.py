@@ -15,7 +15,8 @@ from garverse.io.synth_items import read_synth_index
 from garverse.models.coarse import coarse_input, crop_box
 from garverse.models.normals import (NormalEstimator, NormalEstimatorConfig, angular_error_deg,
                                      load_normal_estimator)
-from garverse.train.normals import (NORMAL_PRESETS, load_normal_dataset, normal_loss, normal_metrics,
+from garverse.train.normals import (NORMAL_PRESETS, NormalTrainConfig, load_normal_dataset, mirror_normal_sample,
+                                    normal_loss, normal_metrics,
                                     train_normals)
 
 TINY = NORMAL_PRESETS["smoke"].model
@@ -90,6 +91,49 @@ def test_samples_line_up_with_the_view(mini_synth_run):
     assert math.isfinite(box.side)
 
 
+def test_mirror_flips_every_channel_and_negates_the_normals_x():
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.rand(5, 3, 4, generator=g), torch.rand(7, 3, 4, generator=g)
+    mx, my = mirror_normal_sample(x, y)
+    # hand-computed: column j of the mirror is column 3 - j of the original
+    for j in range(4):
+        torch.testing.assert_close(mx[:, :, j], x[:, :, 3 - j])
+        torch.testing.assert_close(my[[1, 2, 4, 5, 6], :, j], y[[1, 2, 4, 5, 6], :, 3 - j])
+        torch.testing.assert_close(my[[0, 3], :, j], -y[[0, 3], :, 3 - j])
+    # an involution, and the inputs are left as they were
+    back = mirror_normal_sample(mx, my)
+    torch.testing.assert_close(back[0], x)
+    torch.testing.assert_close(back[1], y)
+    # the normals stay unit: a mirror is a reflection
+    n = torch.nn.functional.normalize(y[0:3], dim=0)
+    torch.testing.assert_close(mirror_normal_sample(x, torch.cat([n, y[3:]]))[1][0:3].norm(dim=0),
+                               torch.ones(3, 4))
+    with pytest.raises(ValueError, match="mirror_probability"):
+        NormalTrainConfig(mirror_probability=1.5)
+
+
+@pytest.mark.slow
+def test_training_samples_are_mirrored_with_their_probability(mini_synth_run):
+    root, _ = mini_synth_run
+    index = read_synth_index(root)
+    cfg = dataclasses.replace(TINY, input_size=64)
+    # augmentation that changes nothing but the mirror
+    still = dataclasses.replace(NORMAL_PRESETS["smoke"].augment, box_shift=0.0, box_scale=(1.0, 1.0),
+                                brightness=(1.0, 1.0), contrast=(1.0, 1.0), saturation=(1.0, 1.0),
+                                noise_std=0.0, mask_morph_prob=0.0)
+    plain = load_normal_dataset(index, "train", cfg, still, 0, mirror_probability=0.0)
+    always = load_normal_dataset(index, "train", cfg, still, 0, mirror_probability=1.0)
+    assert len(plain) >= 1
+    for i in range(min(len(plain), 3)):
+        a, b = plain[i], always[i]
+        mx, my = mirror_normal_sample(a["input"], a["target"])
+        torch.testing.assert_close(b["input"], mx)
+        torch.testing.assert_close(b["target"], my)
+    # validation (augmentation off) is never mirrored
+    val = load_normal_dataset(index, "train", cfg, dataclasses.replace(still, enabled=False), 0, mirror_probability=1.0)
+    torch.testing.assert_close(val[0]["target"], plain[0]["target"])
+
+
 @pytest.mark.slow
 def test_smoke_training_writes_a_loadable_checkpoint(mini_synth_run, tmp_path):
     root, _ = mini_synth_run
@@ -121,3 +165,11 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
                    "--preset", "smoke", "--no-progress"])
     assert rc == 2 and "no such synthesis directory" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_mirror_out_of_range_exits_2_and_writes_nothing(tmp_path, capsys):
+    for model in ("normals", "implicit"):
+        rc = cli_main(["train", model, "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--preset", "smoke",
+                       "--mirror", "2", "--no-progress"])
+        assert rc == 2 and "mirror_probability must be in [0, 1]" in capsys.readouterr().err
+        assert not (tmp_path / "o").exists()

@@ -45,11 +45,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--pose-features", action="store_true",
                    help="add the MediaPipe pose network's body-part maps to the parser's encoder "
                         "(garverse.vision.pose_features; ParserConfig.pose_features)")
-    _add_model(models, "normals", "the garment normal estimator: image crop -> front and back garment normal maps",
-               "the garment normal estimator on the train split of a synthesis's render views and validate it on "
-               "the test split", "normal_estimator.safetensors",
-               "synthesis directory (garverse synth --out), with renders", NORMAL_PRESET_NAMES,
-               "smoke: a few steps of a tiny network (checks); ship: the run to ship", run_normals)
+    g = _add_model(models, "normals", "the garment normal estimator: image crop -> front and back garment normal maps",
+                   "the garment normal estimator on the train split of a synthesis's render views and validate it on "
+                   "the test split", "normal_estimator.safetensors",
+                   "synthesis directory (garverse synth --out), with renders", NORMAL_PRESET_NAMES,
+                   "smoke: a few steps of a tiny network (checks); ship: the run to ship", run_normals)
+    _add_mirror_argument(g)
     g = _add_model(models, "boundary", "the geometry-aware boundary predictor: boundary-cylinder occupancies",
                    "the geometry-aware boundary predictor (paper §4.4) on the train split of a synthesis and "
                    "validate it on the test split", "boundary_predictor.safetensors",
@@ -71,7 +72,24 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--predicted-normals", type=float, default=None,
                    help="probability that a training sample reads the predicted normal maps rather than the true "
                         "ones (default: the preset's; ship: 1)")
+    _add_mirror_argument(g)
     return p
+
+
+def _add_mirror_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mirror", type=float, default=None, metavar="P",
+                   help="probability that a training sample is mirrored left-right (normals' x negated; "
+                        "default: the preset's, 0.5; 0: never)")
+
+
+def _mirrored(presets: dict, args: argparse.Namespace) -> tuple[dict, list[str]]:
+    """``presets`` with ``--mirror`` applied (ValueError out of range: exit 2), and the flag to record."""
+    import dataclasses
+
+    if args.mirror is None:
+        return presets, []
+    return ({k: dataclasses.replace(v, mirror_probability=args.mirror) for k, v in presets.items()},
+            ["--mirror", str(args.mirror)])
 
 
 def _add_model(models, name: str, help_: str, what: str, checkpoint: str, data_help: str,
@@ -167,7 +185,8 @@ def run_parser(args: argparse.Namespace) -> int:
 def run_normals(args: argparse.Namespace) -> int:
     from garverse.train.normals import NORMAL_PRESETS, train_normals
 
-    return _run(args, NORMAL_PRESETS, train_normals)
+    presets, flags = _mirrored(NORMAL_PRESETS, args)
+    return _run_ablation(args, presets, train_normals, flags) if flags else _run(args, presets, train_normals)
 
 
 def run_implicit(args: argparse.Namespace) -> int:
@@ -184,6 +203,8 @@ def run_implicit(args: argparse.Namespace) -> int:
         changes["predicted_normals"] = args.predicted_normals
         inputs += ["--predicted-normals", str(args.predicted_normals)]
     presets = {k: dataclasses.replace(v, **changes) for k, v in IMPLICIT_PRESETS.items()}  # ValueError: exit 2
+    presets, mirror = _mirrored(presets, args)
+    inputs += mirror
     flags = [f for f, on in (("--no-coarse-prior", args.no_coarse_prior), ("--no-normals", args.no_normals)) if on]
     if args.no_coarse_prior or args.no_normals:
         presets = {k: dataclasses.replace(v, model=dataclasses.replace(

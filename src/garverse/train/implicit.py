@@ -44,7 +44,11 @@ for the coarse prior alone (inside capped M_P), and both accuracies.
 
 Augmentation (train split; ``train.coarse.CoarseAugment``): the crop box moved and scaled (the
 points' crop coordinates follow), colour jitter, noise and mask morphology on the first five
-channels.
+channels; and with probability ``mirror_probability`` the mirror image (:func:`mirror_implicit_sample`,
+as the normal estimator's ``train.normals.mirror_normal_sample``): the crop flipped left-right with
+its normal maps' x negated, and each point's ``crop_x`` and ``coarse_dx`` negated (depth, signed
+distance and occupancy are unchanged by the reflection x -> -x of the camera frame). Why: 800
+items; the network's val IoU stopped rising after 1,000 of its 7,000 steps (session 15's run).
 """
 
 from __future__ import annotations
@@ -71,7 +75,7 @@ from garverse.geometry.sampling import sample_surface
 from garverse.io.config_dict import dataclass_to_dict
 from garverse.io.synth_items import FineItem, SynthIndex
 from garverse.models.coarse import CoarseSource, CropBox, sample_source
-from garverse.models.implicit import (NORMAL_CHANNELS, SDF_CHANNEL, CoarsePrior, ImplicitSurface, ImplicitSurfaceConfig,
+from garverse.models.implicit import (INPUT_CHANNELS, NORMAL_CHANNELS, POINT_CHANNELS, SDF_CHANNEL, CoarsePrior, ImplicitSurface, ImplicitSurfaceConfig,
                                       coarse_prior, depth_reference_m, implicit_source, normals_source, query_features)
 from garverse.models.normals import (LoadedNormalEstimator, load_normal_estimator, predict_normal_maps,
                                      shipped_normal_estimator)
@@ -135,10 +139,14 @@ class ImplicitTrainConfig:
     predicted_normals: float = 0.0
     """Probability that a training sample's normal maps are the estimator's rather than the truth
     (needs ``normal_model``)."""
+    mirror_probability: float = 0.5
+    """Probability that a training sample is mirrored (:func:`mirror_implicit_sample`); 0: never."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.predicted_normals <= 1.0:
             raise ValueError(f"predicted_normals must be in [0, 1], got {self.predicted_normals}")
+        if not 0.0 <= self.mirror_probability <= 1.0:
+            raise ValueError(f"mirror_probability must be in [0, 1], got {self.mirror_probability}")
         if self.predicted_normals > 0 and self.normal_model is None:
             raise ValueError("predicted_normals > 0 needs a normal_model")
 
@@ -205,6 +213,23 @@ def sample_query_points(garment: TriMesh, coarse_posed: TriMesh, sampling: Impli
 # --- dataset -------------------------------------------------------------------------------------
 
 
+#: Image channels holding a camera-frame x (front_x, back_x), negated by a mirror.
+X_IMAGE_CHANNELS = tuple(INPUT_CHANNELS.index(c) for c in ("front_x", "back_x"))
+#: Point channels negated by a mirror (crop_x, coarse_dx).
+X_POINT_CHANNELS = tuple(POINT_CHANNELS.index(c) for c in ("crop_x", "coarse_dx"))
+
+
+def mirror_implicit_sample(image: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mirror image of an (image (11, S, S), points (N, 7)) sample (module docstring): the
+    crop flipped left-right with the normals' x negated; the points' ``crop_x`` and ``coarse_dx``
+    negated. Their occupancy is the same."""
+    image = torch.flip(image, dims=(-1,)).clone()
+    image[list(X_IMAGE_CHANNELS)] *= -1.0
+    points = points.clone()
+    points[:, list(X_POINT_CHANNELS)] *= -1.0
+    return image, points
+
+
 @dataclass(frozen=True, eq=False)
 class ViewRecord:
     """One render view of an item: its pooled 11-channel window (float16), crop box, camera, z_ref."""
@@ -227,8 +252,11 @@ class ImplicitDataset(torch.utils.data.Dataset):
     pixels, ``sample`` int64 (module docstring)."""
 
     def __init__(self, views: list[ViewRecord], items: list[QueryPoints], input_size: int,
-                 points_per_sample: int, augment: CoarseAugment, seed: int, predicted_normals: float = 0.0):
+                 points_per_sample: int, augment: CoarseAugment, seed: int, predicted_normals: float = 0.0,
+                 mirror_probability: float = 0.0):
         self.views, self.items = views, items
+        self.mirror_probability = float(mirror_probability)
+        """Probability that an augmented sample is mirrored (drawn from its own stream)."""
         self.input_size, self.points_per_sample = int(input_size), int(points_per_sample)
         self.augment, self.seed = augment, int(seed)
         self.predicted_normals = float(predicted_normals)
@@ -277,6 +305,10 @@ class ImplicitDataset(torch.utils.data.Dataset):
         prior = CoarsePrior(pts.prior.signed_distance_m[idx].astype(np.float64),
                             pts.prior.offset_world[idx].astype(np.float64))
         points = query_features(pts.points[idx], v.camera, box, v.depth_ref_m, prior)
+        # its own stream, so the other draws stay those of a run without mirroring
+        if rng is not None and self.mirror_probability > 0.0 and \
+                np.random.default_rng([self.seed, self.epoch, i, 2]).random() < self.mirror_probability:
+            image, points = mirror_implicit_sample(image, points)
         return {"image": image, "points": points, "occupancy": torch.from_numpy(pts.occupancy[idx].astype(np.float32)),
                 "box": torch.tensor([box.x0, box.y0, box.side], dtype=torch.float64),
                 "sample": torch.tensor(i, dtype=torch.int64)}
@@ -292,11 +324,11 @@ def prepare_item(item: FineItem, smooth_iterations: int, sampling: ImplicitSampl
 def load_implicit_dataset(index: SynthIndex, split: Literal["train", "test"], categories: tuple[str, ...],
                           config: ImplicitSurfaceConfig, sampling: ImplicitSampling, augment: CoarseAugment,
                           seed: int, normal_model: LoadedNormalEstimator | None = None,
-                          predicted_normals: float = 0.0) -> ImplicitDataset:
+                          predicted_normals: float = 0.0, mirror_probability: float = 0.0) -> ImplicitDataset:
     """Samples of ``split`` of ``categories``; views with an empty amodal mask are skipped (logged),
     and so is an item without views. Item points are seeded by (seed, class id, item index).
     With ``normal_model``, each view also keeps the estimator's normal maps (read with probability
-    ``predicted_normals``)."""
+    ``predicted_normals``). Augmented samples are mirrored with ``mirror_probability``."""
     smooth = int(index.config.get("skin_smoothing_iterations", 10))
     views, items = [], []
     size = config.input_size
@@ -322,7 +354,8 @@ def load_implicit_dataset(index: SynthIndex, split: Literal["train", "test"], ca
         if records:
             views.extend(records)
             items.append(pts)
-    return ImplicitDataset(views, items, size, sampling.points_per_sample, augment, seed, predicted_normals)
+    return ImplicitDataset(views, items, size, sampling.points_per_sample, augment, seed, predicted_normals,
+                           mirror_probability)
 
 
 # --- loss and metrics ----------------------------------------------------------------------------
@@ -401,7 +434,7 @@ def train_implicit(data_dir: str | os.PathLike, out_dir: str | os.PathLike, conf
             raise ValueError(f"normal model {path} not found (train it with `garverse train normals`)")
         normal_model = load_normal_estimator(path)
     train_set = load_implicit_dataset(index, "train", categories, config.model, config.sampling, config.augment, seed,
-                                      normal_model, config.predicted_normals)
+                                      normal_model, config.predicted_normals, config.mirror_probability)
     val_set = load_implicit_dataset(index, "test", categories, config.model, config.sampling,
                                     dataclasses.replace(config.augment, enabled=False), seed, normal_model,
                                     1.0 if normal_model is not None else 0.0)

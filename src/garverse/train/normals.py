@@ -16,8 +16,12 @@ constant prediction (the mean target normal per layer) as the reference.
 
 Augmentation (train split, seeded by (seed, epoch, sample)): the crop box moved and scaled (targets
 follow, so geometry stays aligned) and the colour jitter, noise and mask morphology of the coarse
-estimator (``train.coarse.augment_channels``). No mirroring: it would have to mirror the normals'
-x too (possible, not needed at this data size).
+estimator (``train.coarse.augment_channels``), and with probability ``mirror_probability`` a mirror
+image (:func:`mirror_normal_sample`): input and targets flipped left-right and the normals' camera x
+negated. Mirroring the crop is the reflection of the scene in the plane through the camera centre
+and the crop's centre column; taking it as x -> -x in the camera frame neglects that plane's tilt
+(the crop centre's angle off the optical axis, a few degrees for a person the camera looks at).
+Why: the shipped estimator without it ended with train loss 1.29 against val 1.44 (1,600 views).
 """
 
 from __future__ import annotations
@@ -59,6 +63,12 @@ class NormalTrainConfig:
     augment: CoarseAugment = field(default_factory=CoarseAugment)
     l1_weight: float = 1.0
     """Weight of the L1 term beside (1 - cos)."""
+    mirror_probability: float = 0.5
+    """Probability that a training sample is mirrored (:func:`mirror_normal_sample`); 0: never."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.mirror_probability <= 1.0:
+            raise ValueError(f"mirror_probability must be in [0, 1], got {self.mirror_probability}")
 
 
 #: ``smoke``: a few steps of a tiny network (tests); ``ship``: the run to ship (docs/training.md).
@@ -69,14 +79,28 @@ NORMAL_PRESETS: dict[str, NormalTrainConfig] = {
 }
 
 
+#: Target channels holding a camera-frame x (front x, back x), negated by a mirror.
+X_TARGET_CHANNELS = (0, 3)
+
+
+def mirror_normal_sample(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mirror image of a (input (C, S, S), target (7, S, S)) sample: every channel flipped
+    left-right, the two normal layers' x negated (module docstring)."""
+    x, y = torch.flip(x, dims=(-1,)), torch.flip(y, dims=(-1,)).clone()
+    y[list(X_TARGET_CHANNELS)] *= -1.0
+    return x, y
+
+
 class NormalDataset(torch.utils.data.Dataset):
     """``dataset[i]``: ``input`` (5, S, S), ``target`` (7, S, S) (front xyz, back xyz, weight),
     ``sample`` index. Each view is reduced once to the two windows every moved box samples from."""
 
     def __init__(self, inputs: list[CoarseSource], targets: list[CoarseSource], boxes: list[CropBox],
-                 input_size: int, augment: CoarseAugment, seed: int, names: list[str]):
+                 input_size: int, augment: CoarseAugment, seed: int, names: list[str],
+                 mirror_probability: float = 0.0):
         self.inputs, self.targets, self.boxes = inputs, targets, boxes
         self.input_size, self.augment, self.seed, self.names = int(input_size), augment, int(seed), names
+        self.mirror_probability = float(mirror_probability)
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -96,12 +120,15 @@ class NormalDataset(torch.utils.data.Dataset):
         y = sample_source(self.targets[i], box, self.input_size)
         if rng is not None:
             x = augment_channels(x, aug, rng)
+            if rng.uniform() < self.mirror_probability:
+                x, y = mirror_normal_sample(x, y)
         return {"input": x, "target": y, "sample": torch.tensor(i, dtype=torch.int64)}
 
 
 def load_normal_dataset(index: SynthIndex, split: Literal["train", "test"], config: NormalEstimatorConfig,
-                        augment: CoarseAugment, seed: int) -> NormalDataset:
-    """Samples of ``split`` of every category of the synthesis (views with an empty amodal mask skipped)."""
+                        augment: CoarseAugment, seed: int, mirror_probability: float = 0.0) -> NormalDataset:
+    """Samples of ``split`` of every category of the synthesis (views with an empty amodal mask
+    skipped); mirrored with ``mirror_probability`` when ``augment`` is enabled."""
     inputs, targets, boxes, names = [], [], [], []
     size = config.input_size
     for cat, i, item_dir, item in split_items(index, split):
@@ -114,7 +141,7 @@ def load_normal_dataset(index: SynthIndex, split: Literal["train", "test"], conf
                                          view.mask_amodal.shape, box, size, augment.reach))
             boxes.append(box)
             names.append(f"{cat}/{i:05d}/{v}")
-    return NormalDataset(inputs, targets, boxes, size, augment, seed, names)
+    return NormalDataset(inputs, targets, boxes, size, augment, seed, names, mirror_probability)
 
 
 def normal_loss(model: NormalEstimator, batch: Mapping[str, torch.Tensor], l1_weight: float = 1.0) -> torch.Tensor:
@@ -165,7 +192,7 @@ def train_normals(data_dir: str | os.PathLike, out_dir: str | os.PathLike, confi
     data_dir = Path(data_dir)
     index, _ = open_synthesis(data_dir)
     seed = config.train.seed
-    train_set = load_normal_dataset(index, "train", config.model, config.augment, seed)
+    train_set = load_normal_dataset(index, "train", config.model, config.augment, seed, config.mirror_probability)
     val_set = load_normal_dataset(index, "test", config.model, dataclasses.replace(config.augment, enabled=False),
                                   seed)
     if len(train_set) == 0:
