@@ -15,6 +15,9 @@ ground truth M_D:
   M_I with ``register.curve_targets.register_to_curves``; the true body filled into M_I where M_P
   encloses it, ``recon.fine_surface.worn_on_body``, unless ``--no-body-fill``), pushed out of the true body as
   ``recon.fine.refine_person`` does: template topology.
+- ``fine_no_silhouette``: the same run's garment before its last step, the silhouette fit
+  (``FineConfig.silhouette``, session 17), pushed out of the body likewise; printed when the step
+  is on (``--no-silhouette`` turns it off for every row).
 - ``implicit_unregistered``: the same run's M_I as marching cubes gives it, unregistered (closed,
   hole-capped, topology lost: what the official code outputs; no boundary loops, so no boundary IoU).
 - ``implicit_dense`` (``--dense``): the same network and view evaluated on **every** voxel of a grid
@@ -87,7 +90,8 @@ from _machine import print_machine
 from bench_coarse import _nanmedian
 
 #: Row order of the tables (module docstring).
-VARIANTS: tuple[str, ...] = ("coarse", "fine", "implicit_unregistered", "implicit_dense", "no_coarse_prior",
+VARIANTS: tuple[str, ...] = ("coarse", "fine", "fine_no_silhouette", "implicit_unregistered", "implicit_dense",
+                             "no_coarse_prior",
                              "boundary_2d", "no_normals")
 #: Ablation row -> (network kind, config flag that its model must have False).
 ABLATION_FLAGS: dict[str, tuple[str, str]] = {"no_coarse_prior": ("implicit", "use_coarse_prior"),
@@ -236,6 +240,8 @@ def main() -> None:
     ap.add_argument("--band-mm", type=float, default=None, help="band half-width (default FineConfig's)")
     ap.add_argument("--displacement-smoothing", type=float, default=None,
                     help="λ of the low-pass on the registration's displacement (default FineConfig's; 0: off)")
+    ap.add_argument("--no-silhouette", action="store_true",
+                    help="without the fine level's last step, the silhouette fit (FineConfig.silhouette)")
     ap.add_argument("--registration", choices=("full", "quick", "refine"), default="refine",
                     help="registration schedule (default refine, as FineConfig)")
     ap.add_argument("--views", type=int, default=1, help="views per test item")
@@ -286,6 +292,7 @@ def main() -> None:
     base = FineConfig(registration=args.registration)
     base = dataclasses.replace(base, voxel_m=base.voxel_m if args.voxel_mm is None else args.voxel_mm / 1000.0,
                                band_m=base.band_m if args.band_mm is None else args.band_mm / 1000.0,
+                               silhouette=None if args.no_silhouette else base.silhouette,
                                displacement_smoothing=base.displacement_smoothing if args.displacement_smoothing is None
                                else args.displacement_smoothing)
     dense_voxel_m = base.voxel_m if args.dense_voxel_mm is None else args.dense_voxel_mm / 1000.0
@@ -391,6 +398,12 @@ def main() -> None:
                     results.setdefault(variant, []).append(row)
                     if variant != "fine":
                         continue
+                    if fine.silhouette is not None:
+                        before = TriMesh(resolve_collisions(fine.registered.vertices, item.body_posed.vertices,
+                                                            item.body_posed.faces), fine.registered.faces)
+                        results.setdefault("fine_no_silhouette", []).append(
+                            {**_score(before, gt, gt_loops, view, [before.vertices[b.vertex_indices]
+                                                                    for b in tmpl.boundaries], args.samples)})
                     results.setdefault("implicit_unregistered", []).append(
                         {**_score(fine.surface, gt, gt_loops, view, None, args.samples),
                          **_queries(fine.num_queries, fine.grid_shape), "t_surface_s": fine.timings_s["surface"]})

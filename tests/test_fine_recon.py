@@ -174,6 +174,8 @@ def test_refine_garment_keeps_the_template_topology(smoke_models, test_view):
 def test_a_boundary_with_too_few_curve_points_keeps_the_coarse_loop(smoke_models, test_view, monkeypatch):
     """The registration gets the predicted curve where there is one and the coarse loop where the
     prediction has fewer than ``min_curve_points`` points."""
+    import dataclasses
+
     import garverse.models.boundary as boundary_module
     from garverse.garment.templates import get_template
     from garverse.models.boundary import BoundaryCurve
@@ -203,7 +205,7 @@ def test_a_boundary_with_too_few_curve_points_keeps_the_coarse_loop(smoke_models
         return Result()
 
     monkeypatch.setattr(boundary_module, "predict_boundary_curves", scripted_curves)
-    cfg = _fast_config(smoke_models)
+    cfg = dataclasses.replace(_fast_config(smoke_models), silhouette=None)  # the registration's own result
     fine = refine_garment(view.image, (view.mask_visible, view.mask_amodal), view.camera, coarse, cat,
                           load_fine_models(cfg, spy_registrar), cfg)
     assert fine.boundary_sources == {first: "predicted", **{n: "coarse_loop" for n in rest}}
@@ -246,17 +248,58 @@ def test_the_registered_displacement_is_low_pass_filtered(smoke_models, test_vie
     lam = cfg.displacement_smoothing
     assert lam > 0
     want = coarse.vertices + screened_smooth(shift + noise, coarse.faces, 1.0 / lam)
-    np.testing.assert_allclose(fine.mesh.vertices, want, atol=1e-9)
+    np.testing.assert_allclose(fine.registered.vertices, want, atol=1e-9)  # before the silhouette step
     np.testing.assert_array_equal(fine.mesh.faces, coarse.faces)
-    d = fine.mesh.vertices - coarse.vertices
+    d = fine.registered.vertices - coarse.vertices
     np.testing.assert_allclose(d.mean(axis=0), (shift + noise).mean(axis=0), atol=1e-9)  # 1^T K = 0
     assert np.linalg.norm(d - d.mean(0), axis=1).mean() < 0.6 * np.linalg.norm(noise - noise.mean(0), axis=1).mean()
     assert "smoothing" in fine.timings_s
     raw = refine_garment(view.image, masks, view.camera, coarse, cat, models,
-                         dataclasses.replace(cfg, displacement_smoothing=0.0))
+                         dataclasses.replace(cfg, displacement_smoothing=0.0, silhouette=None))
     np.testing.assert_allclose(raw.mesh.vertices, coarse.vertices + shift + noise, atol=1e-12)
     with pytest.raises(ValueError, match="displacement_smoothing"):
         dataclasses.replace(cfg, displacement_smoothing=-1.0)
+
+
+def test_the_silhouette_step_is_the_last_one(smoke_models, test_view):
+    """With ``FineConfig.silhouette`` the fine garment is ``fit_free_form`` of the registered one
+    (oracle: the function itself), the record says what it did, and the outline
+    moved towards the masks; off, the registered garment is the result."""
+    import dataclasses
+
+    from garverse.core.mesh import TriMesh
+    from garverse.recon.fine import FINE_SILHOUETTE_FIT, load_fine_models, refine_garment
+    from garverse.recon.silhouette_fit import fit_free_form
+
+    view, coarse, cat = test_view
+    shift = np.array([0.03, 0.0, 0.0])  # the registration moved the garment off its masks
+
+    def shifting_registrar(mesh, boundaries, target, curves, category, preset):
+        class Result:
+            seconds = {"nicp": 0.0}
+
+        Result.mesh = TriMesh(mesh.vertices + shift, mesh.faces)
+        return Result()
+
+    cfg = dataclasses.replace(_fast_config(smoke_models), displacement_smoothing=0.0)
+    assert cfg.silhouette == FINE_SILHOUETTE_FIT
+    models = load_fine_models(cfg, shifting_registrar)
+    masks = (view.mask_visible, view.mask_amodal)
+    fine = refine_garment(view.image, masks, view.camera, coarse, cat, models, cfg)
+    np.testing.assert_allclose(fine.registered.vertices, coarse.vertices + shift, atol=1e-12)
+    want = fit_free_form(coarse.vertices + shift, coarse.faces, view.camera, view.mask_visible,
+                         view.mask_amodal, cfg.silhouette)
+    np.testing.assert_allclose(fine.mesh.vertices, want.vertices_world, atol=1e-9)
+    rec = fine.record()["silhouette"]
+    assert rec["skipped"] is None and rec["rms_mm"] > 1.0
+    assert rec["iou_amodal_after"] > rec["iou_amodal_before"] + 0.02
+    assert "silhouette" in fine.timings_s
+    off = refine_garment(view.image, masks, view.camera, coarse, cat, models, dataclasses.replace(cfg, silhouette=None))
+    assert off.silhouette is None and off.record()["silhouette"] is None
+    np.testing.assert_allclose(off.mesh.vertices, coarse.vertices + shift, atol=1e-12)
+    assert off.registered is off.mesh
+    with pytest.raises(ValueError, match="free_form"):
+        dataclasses.replace(cfg, silhouette=dataclasses.replace(FINE_SILHOUETTE_FIT, free_form=None))
 
 
 # --- reconstruct on a real photo ------------------------------------------------------------------

@@ -589,3 +589,49 @@ def test_free_form_stage_skips_a_mostly_hidden_garment(garment):
     opened = _fit(g, g["alpha_true"], visible, amodal,
                   replace(cfg, free_form=FreeFormConfig(min_visible_fraction=0.0)))
     assert opened.free_form_rms_m > 0.0
+
+
+def test_fit_free_form_alone_is_the_fits_free_form_stage(garment):
+    """``fit_free_form`` on the PCA stage's result is the free-form stage of ``fit_silhouette``
+    (oracle: the same energy from the same start), and it reports the hard IoUs it moved between."""
+    from garverse.recon.silhouette_fit import FreeFormConfig, fit_free_form
+
+    g = garment
+    target = g["posed"](g["alpha_true"])
+    depth = np.clip((0.9 - target[:, 2]) / 0.5, 0.0, 1.0)
+    squeezed = target.copy()
+    squeezed[:, 0] *= 1.0 - 0.45 * depth
+    mask = hard_silhouette(squeezed, g["faces"], g["camera"])
+    cfg = replace(SilhouetteFitConfig(), free_form=FreeFormConfig())
+    pca_only = _fit(g, g["alpha_true"], mask, mask)
+    both = _fit(g, g["alpha_true"], mask, mask, cfg)
+    alone = fit_free_form(pca_only.vertices_world, g["faces"], g["camera"], mask, mask, cfg)
+    assert alone.skipped is None
+    # the image-plane axes are taken at the start's centroid, fit_silhouette's at the initial
+    # garment's (a few mm apart): 0.02 mm measured
+    np.testing.assert_allclose(alone.vertices_world, both.vertices_world, atol=1e-4)
+    assert alone.iou_amodal_before == pytest.approx(pca_only.iou_amodal_after)
+    assert alone.iou_amodal_after == pytest.approx(both.iou_amodal_after, abs=2e-3)
+    assert alone.iou_amodal_after > alone.iou_amodal_before + FREE_FORM_MIN_GAIN
+    assert alone.rms_m == pytest.approx(both.free_form_rms_m, abs=1e-6)
+
+
+def test_fit_free_form_skips_what_it_cannot_fit(garment):
+    from garverse.recon.silhouette_fit import FreeFormConfig, fit_free_form
+
+    g = garment
+    v = g["posed"](g["alpha_true"])
+    amodal = hard_silhouette(v, g["faces"], g["camera"])
+    cfg = replace(SilhouetteFitConfig(), free_form=FreeFormConfig())
+    empty = fit_free_form(v, g["faces"], g["camera"], np.zeros_like(amodal), amodal, cfg)
+    assert empty.skipped == "empty visible mask" and empty.rms_m == 0.0
+    np.testing.assert_array_equal(empty.vertices_world, v)
+    strip = amodal.copy()
+    cols = np.flatnonzero(amodal.any(0))
+    strip[:, cols.min() + (cols.max() - cols.min()) // 5:] = False
+    gated = fit_free_form(v, g["faces"], g["camera"], strip, amodal, cfg)
+    assert gated.skipped.startswith("visible fraction") and gated.iou_amodal_after == gated.iou_amodal_before
+    with pytest.raises(ValueError, match="free_form"):
+        fit_free_form(v, g["faces"], g["camera"], amodal, amodal, SilhouetteFitConfig())
+    with pytest.raises(ValueError, match="masks must be"):
+        fit_free_form(v, g["faces"], g["camera"], amodal[:-1], amodal[:-1], cfg)

@@ -18,6 +18,12 @@ Per garment (:func:`refine_garment`):
    as for the coarse level) is registered onto M_I with the curves as boundary targets; the
    displacement from M_P is then low-pass filtered over the template's edges
    (``FineConfig.displacement_smoothing``), which keeps the correction and drops M_I's ripples.
+5. **Silhouette** (beyond the paper, session 17): the coarse level's free-form silhouette stage
+   (``recon.silhouette_fit.fit_free_form``: smooth modes of the template's edge graph, in the image
+   plane and along the normals, with the body term) moves the registered garment's outline onto its
+   masks (``FineConfig.silhouette``; the layer order's hidden / outside pixels as the coarse fit's).
+   The implicit surface moves little beyond M_P where the drape flares (hems, wide sleeves), and the
+   registration follows it; the masks see that flare's outline.
 
 **Why the registration is passed in** (:class:`Registrar`): ``recon`` and ``register`` are both
 stages, and no stage imports another (tests/test_layers.py). The caller that may import both, the
@@ -50,6 +56,7 @@ from garverse.models.boundary import BoundaryCurveConfig, LoadedBoundaryPredicto
 from garverse.models.implicit import LoadedImplicitSurface
 from garverse.models.normals import SHIPPED_ASSET as SHIPPED_NORMAL_ASSET
 from garverse.models.normals import LoadedNormalEstimator, crop_maps_to_image, predict_normal_maps
+from garverse.recon.silhouette_fit import FreeFormConfig, SilhouetteFitConfig
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +68,14 @@ SHIPPED_FINE_MODELS: dict[str, str] = {
     "implicit": "implicit/implicit_surface.safetensors",
     "boundary": "boundary/boundary_predictor.safetensors",
 }
+#: The fine level's silhouette stage (``FineConfig.silhouette``): the free-form stage alone, at the
+#: camera's resolution up to 384 px (the coarse fit's 128 px raster is coarser than the fine
+#: garment's outline), one unit of a mode moving the garment 1 cm RMS (the coarse fit's 2 cm: the
+#: fine garment starts closer) and 4x the coarse fit's smoothness weight. Chosen on test items 0-2
+#: of each category (``runs/exp/fine_sil2.py``, session 17: the smoothness kept the trousers' normal
+#: consistency, 0.919 at 0.05 against 0.926), checked on items 3-5: Chamfer lower in all five
+#: categories, normal consistency within 0.005 (docs/reconstruction.md).
+FINE_SILHOUETTE_FIT = SilhouetteFitConfig(max_side_px=384, free_form=FreeFormConfig(unit_m=0.01, smoothness_weight=0.2))
 #: Boundary targets: "predicted" (the boundary predictor's curve) or "coarse_loop" (fallback).
 BoundarySource = Literal["predicted", "coarse_loop"]
 
@@ -132,6 +147,9 @@ class FineConfig:
     keeps the correction's broad shape. Chosen on test items 3-4 of each category of the train
     synthesis (``runs/exp``, session 15): λ = 2 raised NC in all five (by 0.014-0.030) with Chamfer
     within ±0.9 mm; λ = 10 and 50 raised NC a little more but cost trousers 1.4 and 3.6 mm."""
+    silhouette: SilhouetteFitConfig | None = field(default_factory=lambda: FINE_SILHOUETTE_FIT)
+    """The last step (module docstring, step 5): ``recon.silhouette_fit.fit_free_form`` with these
+    settings (its ``free_form`` must be set); None: off (the fine level as before session 17)."""
 
     def __post_init__(self) -> None:
         if not (self.band_m > 0 and self.voxel_m > 0):
@@ -140,6 +158,8 @@ class FineConfig:
             raise ValueError(f"displacement_smoothing must be >= 0, got {self.displacement_smoothing}")
         if self.min_curve_points < 3:
             raise ValueError(f"min_curve_points must be >= 3 (a curve target), got {self.min_curve_points}")
+        if self.silhouette is not None and self.silhouette.free_form is None:
+            raise ValueError("FineConfig.silhouette needs a free_form stage (or None for no silhouette step)")
 
 
 class FineModelsUnavailable(ValueError):
@@ -221,6 +241,10 @@ class FineGarment:
         grid_shape: the marching-cubes grid (nx, ny, nz).
         flipped_face_fraction: faces whose normal turned against M_P's (``geometry.metrics``).
         p99_to_surface_mm: 99th percentile of the registered vertices' distances to M_I, mm.
+        silhouette: the silhouette step's record (amodal IoU before / after, RMS move, why
+            skipped), or None when it is off.
+        registered: the garment before the silhouette step (``mesh`` when it is off): what the
+            benchmark's ``fine_no_silhouette`` row scores.
         timings_s: seconds per stage (normals, implicit_view, surface, boundaries, registration,
             metrics, total) and the registration's own steps (``registration.<step>``).
     """
@@ -238,6 +262,8 @@ class FineGarment:
     flipped_face_fraction: float
     p99_to_surface_mm: float
     timings_s: dict[str, float]
+    silhouette: dict | None = None
+    registered: TriMesh | None = None
 
     def record(self) -> dict:
         """The JSON summary reconstruct's report holds."""
@@ -248,6 +274,7 @@ class FineGarment:
                                    "coverage": round(float(self.curve_coverage[n]), 4)} for n in self.curves},
                 "flipped_face_fraction": round(float(self.flipped_face_fraction), 5),
                 "p99_to_surface_mm": round(float(self.p99_to_surface_mm), 3),
+                "silhouette": self.silhouette,
                 "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()}}
 
 
@@ -284,7 +311,8 @@ def boundary_inputs(boundary_model: LoadedBoundaryPredictor, rgb: np.ndarray, ma
 
 def refine_garment(photo_rgb: np.ndarray, masks: tuple[np.ndarray, np.ndarray], camera: PerspectiveCamera,
                    coarse: TriMesh, category: str, models: FineModels, config: FineConfig = FineConfig(),
-                   body: TriMesh | None = None) -> FineGarment:
+                   body: TriMesh | None = None,
+                   occlusion: tuple[np.ndarray | None, np.ndarray | None] = (None, None)) -> FineGarment:
     """The fine garment of one posed coarse garment (module docstring, steps 1-4).
 
     Args:
@@ -295,7 +323,10 @@ def refine_garment(photo_rgb: np.ndarray, masks: tuple[np.ndarray, np.ndarray], 
         coarse: the posed coarse garment M_P in ``category``'s template topology (world, metres).
         models: :func:`load_fine_models`.
         body: the posed body (world metres), filled into M_I where M_P encloses it
-            (``recon.fine_surface.worn_on_body``); None: the network's surface alone.
+            (``recon.fine_surface.worn_on_body``) and kept out of by the silhouette step; None: the
+            network's surface alone, no body term.
+        occlusion: (covered, shown_under) masks of the garments worn over / under this one, for the
+            silhouette step (``recon.reconstruct.occlusion_masks``; None: none).
     Returns:
         :class:`FineGarment`. Raises ``ValueError`` when it cannot be refined (an empty mask, an empty
         or unusable fine surface: ``register.RegistrationInputError`` is one, a non-finite result).
@@ -365,6 +396,20 @@ def refine_garment(photo_rgb: np.ndarray, masks: tuple[np.ndarray, np.ndarray], 
         d = screened_smooth(mesh.vertices - coarse.vertices, coarse.faces, 1.0 / config.displacement_smoothing)
         mesh = TriMesh(coarse.vertices + d, coarse.faces)
         timings["smoothing"] = time.perf_counter() - t
+    silhouette, registered = None, mesh
+    if config.silhouette is not None:
+        from garverse.recon.silhouette_fit import fit_free_form
+
+        fit = fit_free_form(mesh.vertices, mesh.faces, camera, vis, amodal, config.silhouette,
+                            None if body is None else body.vertices, None if body is None else body.faces,
+                            occlusion[0], occlusion[1])
+        mesh = TriMesh(fit.vertices_world, coarse.faces)
+        timings["silhouette"] = fit.seconds
+        silhouette = {"iou_amodal_before": round(float(fit.iou_amodal_before), 4),
+                      "iou_amodal_after": round(float(fit.iou_amodal_after), 4), "rms_mm": round(1000 * fit.rms_m, 3),
+                      "skipped": fit.skipped}
+        if not np.isfinite(mesh.vertices).all():
+            raise ValueError(f"{category}: the silhouette step returned non-finite vertices")
 
     t = time.perf_counter()
     flipped = flipped_face_fraction(mesh, coarse)
@@ -372,7 +417,7 @@ def refine_garment(photo_rgb: np.ndarray, masks: tuple[np.ndarray, np.ndarray], 
     timings["metrics"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_all
     return FineGarment(mesh, fine.mesh, front, back, curves, sources, coverage, fine.num_queries, fine.num_voxels,
-                       tuple(fine.grid_shape), flipped, p99, timings)
+                       tuple(fine.grid_shape), flipped, p99, timings, silhouette, registered)
 
 
 # --- a reconstructed person --------------------------------------------------------------------
@@ -398,6 +443,7 @@ def refine_person(rec, config: FineConfig, register: Registrar | None, workers: 
 
     from garverse.body.anny_body import get_body, inverse_lbs
     from garverse.garment.posing import resolve_collisions, wear_in_order
+    from garverse.recon.reconstruct import occlusion_masks
 
     t = time.perf_counter()
     try:
@@ -412,12 +458,13 @@ def refine_person(rec, config: FineConfig, register: Registrar | None, workers: 
     body_faces = get_body().faces
     bone_t = torch.as_tensor(rec.bone_transforms, dtype=torch.float64)[None]
     body_mesh = TriMesh(rec.body_vertices_posed, body_faces)
+    guesses = [g.guess for g in rec.garments]
 
     def refine(g) -> tuple[FineGarment | None, str | None, np.ndarray | None]:
         try:
             fine = refine_garment(res.image.rgb, res.masks.for_category(g.guess.category, g.guess.region),
                                   res.fit.camera, TriMesh(g.vertices_posed, g.faces), g.guess.category, models,
-                                  config, body_mesh)
+                                  config, body_mesh, occlusion_masks(res.masks, guesses, g.guess))
         except ValueError as exc:
             return None, str(exc), None
         # lifted out of the body here, in the garment's own process: it needs no other garment

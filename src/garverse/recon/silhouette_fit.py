@@ -351,6 +351,101 @@ def soft_iou_loss(silhouette: torch.Tensor, visible: torch.Tensor, outside: torc
     return 1.0 - inter / (visible.sum() + (outside * silhouette).sum()).clamp_min(1e-12)
 
 
+def image_plane_axes(camera: PerspectiveCamera, point: np.ndarray) -> np.ndarray:
+    """(2, 3) orthonormal rows: the image's x and y directions at world ``point``, normal to the
+    camera ray through it."""
+    ray = np.asarray(point, dtype=np.float64) - camera.center_world
+    ray = ray / np.linalg.norm(ray)
+    across = camera.world_to_camera[0, :3] - (camera.world_to_camera[0, :3] @ ray) * ray  # the image's x
+    across = across / np.linalg.norm(across)
+    return np.stack([across, np.cross(ray, across)])
+
+
+def body_energy(config: SilhouetteFitConfig, body_vertices: np.ndarray | None, body_faces: np.ndarray | None):
+    """x (V, 3) torch -> w_body E_body + w_deep E_deep (module docstring) against the posed body, or
+    None without a body or with both weights 0."""
+    if body_vertices is None or not (config.body_weight > 0 or config.body_deep_weight > 0):
+        return None
+    from scipy.spatial import cKDTree
+
+    from garverse.geometry.collision import inside_mask
+    from garverse.geometry.normals import vertex_normals
+
+    dt = torch.float32
+    bv = np.asarray(body_vertices, dtype=np.float64)
+    body_f = np.asarray(body_faces, dtype=np.int64)
+    body_tree, body_n = cKDTree(bv), vertex_normals(bv, body_f)
+    bv_t, bn_t = torch.as_tensor(bv, dtype=dt), torch.as_tensor(body_n, dtype=dt)
+
+    def body_term(x: torch.Tensor) -> torch.Tensor:
+        near = torch.as_tensor(body_tree.query(x.detach().double().numpy())[1])
+        height = ((x - bv_t[near]) * bn_t[near]).sum(-1)
+        e = config.body_weight * (torch.relu(config.body_margin_m - height) / 0.01).pow(2).mean()
+        if config.body_deep_weight > 0:
+            # the nearest vertex's normal misjudges points far from the skin (a skirt beside a
+            # hand): the candidates are checked against the body's winding number
+            cand = torch.nonzero(height.detach() < -config.body_deep_m).ravel()
+            if len(cand):
+                cand = cand[torch.as_tensor(inside_mask(x.detach()[cand].double().numpy(), bv, body_f))]
+                e = e + config.body_deep_weight * (
+                    (-height[cand] - config.body_deep_m) / 0.01).pow(2).sum() / len(x)
+        return e
+
+    return body_term
+
+
+@dataclass(frozen=True)
+class FreeFormFit:
+    """:func:`fit_free_form`'s result. Attributes:
+        vertices_world: (V, 3) float64, the moved mesh (the input's where the stage was skipped).
+        iou_amodal_before, iou_amodal_after: IoU of the hard silhouette (camera resolution) with the
+            amodal mask (visible included).
+        rms_m: RMS of the displacement (0 when skipped).
+        skipped: why the stage did not run (the visible-fraction gate), else None.
+        seconds: wall time.
+    """
+
+    vertices_world: np.ndarray
+    iou_amodal_before: float
+    iou_amodal_after: float
+    rms_m: float
+    skipped: str | None
+    seconds: float
+
+
+def fit_free_form(vertices: np.ndarray, faces: np.ndarray, camera: PerspectiveCamera, mask_visible: np.ndarray,
+                  mask_amodal: np.ndarray, config: SilhouetteFitConfig, body_vertices: np.ndarray | None = None,
+                  body_faces: np.ndarray | None = None, mask_covered: np.ndarray | None = None,
+                  mask_shown_under: np.ndarray | None = None) -> FreeFormFit:
+    """The free-form stage alone (module docstring; ``config.free_form``, at ``config.max_side_px``)
+    on any posed mesh: the fine level's last step (``recon.fine``), which moves the registered fine
+    garment's outline onto its masks as the coarse level did the coarse garment's. Masks and body as
+    :func:`fit_silhouette`'s; the gate ``free_form.min_visible_fraction`` applies (an empty visible
+    mask, or one under that fraction of the amodal, leaves the mesh as it is, ``skipped`` saying why)."""
+    t0 = time.perf_counter()
+    ff = config.free_form
+    if ff is None:
+        raise ValueError("fit_free_form needs config.free_form")
+    v0 = np.asarray(vertices, dtype=np.float64)
+    vis, amo = np.asarray(mask_visible, dtype=bool), np.asarray(mask_amodal, dtype=bool) | np.asarray(mask_visible, bool)
+    if vis.shape != (camera.height, camera.width) or amo.shape != vis.shape:
+        raise ValueError(f"masks must be {(camera.height, camera.width)}, got {vis.shape} and {amo.shape}")
+    before = mask_iou(hard_silhouette(v0, faces, camera), amo)
+    fraction = float(vis.sum() / max(amo.sum(), 1))
+    if ff.iterations == 0 or not vis.any() or fraction < ff.min_visible_fraction:
+        why = ("no iterations" if ff.iterations == 0 else "empty visible mask" if not vis.any()
+               else f"visible fraction {fraction:.2f} < {ff.min_visible_fraction}")
+        return FreeFormFit(v0, before, before, 0.0, why, time.perf_counter() - t0)
+    targets = _fit_targets(camera, vis, amo, config.max_side_px, mask_covered if config.covered_hidden else None,
+                           mask_shown_under if config.shown_under_outside else None)
+    faces_t = torch.as_tensor(np.asarray(faces), dtype=torch.long)
+    moved, _ = _free_form_stage(v0, faces_t, targets, image_plane_axes(camera, v0.mean(axis=0)), config,
+                                body_energy(config, body_vertices, body_faces))
+    after = mask_iou(hard_silhouette(moved, faces, camera), amo)
+    rms = float(np.sqrt(np.mean(np.sum((moved - v0) ** 2, axis=1))))
+    return FreeFormFit(moved, before, after, rms, None, time.perf_counter() - t0)
+
+
 def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficients_init: np.ndarray,
                    component_stds: np.ndarray, shape_displacement: np.ndarray, blended_transforms: np.ndarray,
                    faces: np.ndarray, camera: PerspectiveCamera, mask_visible: np.ndarray, mask_amodal: np.ndarray,
@@ -414,14 +509,7 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
     faces_t = torch.as_tensor(np.asarray(faces), dtype=torch.long)
 
     # the translation's basis: world axes, or two axes normal to the camera ray through the centre
-    if config.translation_along_ray:
-        t_basis_np = np.eye(3)
-    else:
-        ray = centre_np - camera.center_world
-        ray = ray / np.linalg.norm(ray)
-        across = camera.world_to_camera[0, :3] - (camera.world_to_camera[0, :3] @ ray) * ray  # the image's x
-        across = across / np.linalg.norm(across)
-        t_basis_np = np.stack([across, np.cross(ray, across)])  # (2, 3) orthonormal rows
+    t_basis_np = np.eye(3) if config.translation_along_ray else image_plane_axes(camera, centre_np)
     t_basis = torch.as_tensor(t_basis_np, dtype=dt)
 
     def place(z_, t_, s_):
@@ -433,33 +521,7 @@ def fit_silhouette(mean_rest: np.ndarray, components_rest: np.ndarray, coefficie
         return mask_iou(m, vis), mask_iou(m, amo | vis)
 
     iou_vis0, iou_amo0 = hard_ious(initial)
-    body_term = None
-    if body_vertices is not None and (config.body_weight > 0 or config.body_deep_weight > 0):
-        from scipy.spatial import cKDTree
-
-        from garverse.geometry.normals import vertex_normals
-
-        from garverse.geometry.collision import inside_mask
-
-        bv = np.asarray(body_vertices, dtype=np.float64)
-        body_f = np.asarray(body_faces, dtype=np.int64)
-        body_tree, body_n = cKDTree(bv), vertex_normals(bv, body_f)
-        bv_t, bn_t = torch.as_tensor(bv, dtype=dt), torch.as_tensor(body_n, dtype=dt)
-
-        def body_term(x: torch.Tensor) -> torch.Tensor:
-            """w_body E_body + w_deep E_deep."""
-            near = torch.as_tensor(body_tree.query(x.detach().double().numpy())[1])
-            height = ((x - bv_t[near]) * bn_t[near]).sum(-1)
-            e = config.body_weight * (torch.relu(config.body_margin_m - height) / 0.01).pow(2).mean()
-            if config.body_deep_weight > 0:
-                # the nearest vertex's normal misjudges points far from the skin (a skirt beside a
-                # hand): the candidates are checked against the body's winding number
-                cand = torch.nonzero(height.detach() < -config.body_deep_m).ravel()
-                if len(cand):
-                    cand = cand[torch.as_tensor(inside_mask(x.detach()[cand].double().numpy(), bv, body_f))]
-                    e = e + config.body_deep_weight * (
-                        (-height[cand] - config.body_deep_m) / 0.01).pow(2).sum() / len(x)
-            return e
+    body_term = body_energy(config, body_vertices, body_faces)
     params = [p for p in (z, t_norm, s_norm) if p.requires_grad]
     opt = torch.optim.Adam(params, lr=config.learning_rate)
     lr_decay = (config.final_learning_rate / config.learning_rate) ** (1.0 / max(config.iterations - 1, 1))
