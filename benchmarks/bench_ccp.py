@@ -54,6 +54,8 @@ def main() -> None:
                     help="val (report) or train (choose settings on these, not on val)")
     ap.add_argument("--out", default="/tmp/garverse_bench_ccp")
     ap.add_argument("--no-fit", action="store_true")
+    ap.add_argument("--fit-side-px", type=int, default=None,
+                    help="the coarse silhouette fit's raster, long side in pixels (default ReconstructConfig's)")
     ap.add_argument("--no-free-form", action="store_true",
                     help="the silhouette fit without its free-form stage (PCA and placement only, as before session 12)")
     ap.add_argument("--garment-masks", default="parser", choices=("parser", "grabcut", "labels"))
@@ -118,6 +120,7 @@ def main() -> None:
         fit = {"shown_under_outside": False} if args.no_shown_under else {}
         fit |= {"covered_hidden": False} if args.no_covered_hidden else {}
         fit |= {"free_form": None} if args.no_free_form else {}
+        fit |= {"max_side_px": args.fit_side_px} if args.fit_side_px is not None else {}
         fit |= {k: v for k, v in (("body_weight", args.body_weight), ("body_deep_weight", args.body_deep_weight))
                 if v is not None}
         cfg = dataclasses.replace(cfg, silhouette_fit=dataclasses.replace(cfg.silhouette_fit, **fit))
