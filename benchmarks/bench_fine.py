@@ -91,8 +91,7 @@ from bench_coarse import _nanmedian
 
 #: Row order of the tables (module docstring).
 VARIANTS: tuple[str, ...] = ("coarse", "fine", "fine_no_silhouette", "implicit_unregistered", "implicit_dense",
-                             "no_coarse_prior",
-                             "boundary_2d", "no_normals")
+                             "no_coarse_prior", "boundary_2d", "no_normals")
 #: Ablation row -> (network kind, config flag that its model must have False).
 ABLATION_FLAGS: dict[str, tuple[str, str]] = {"no_coarse_prior": ("implicit", "use_coarse_prior"),
                                               "boundary_2d": ("boundary", "use_triplane"),

@@ -56,7 +56,7 @@ from garverse.models.boundary import BoundaryCurveConfig, LoadedBoundaryPredicto
 from garverse.models.implicit import LoadedImplicitSurface
 from garverse.models.normals import SHIPPED_ASSET as SHIPPED_NORMAL_ASSET
 from garverse.models.normals import LoadedNormalEstimator, crop_maps_to_image, predict_normal_maps
-from garverse.recon.silhouette_fit import FreeFormConfig, SilhouetteFitConfig
+from garverse.recon.silhouette_fit import FreeFormConfig, SilhouetteFitConfig, fit_free_form
 
 log = logging.getLogger(__name__)
 
@@ -398,8 +398,6 @@ def refine_garment(photo_rgb: np.ndarray, masks: tuple[np.ndarray, np.ndarray], 
         timings["smoothing"] = time.perf_counter() - t
     silhouette, registered = None, mesh
     if config.silhouette is not None:
-        from garverse.recon.silhouette_fit import fit_free_form
-
         fit = fit_free_form(mesh.vertices, mesh.faces, camera, vis, amodal, config.silhouette,
                             None if body is None else body.vertices, None if body is None else body.faces,
                             occlusion[0], occlusion[1])

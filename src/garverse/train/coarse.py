@@ -201,6 +201,15 @@ class CoarseDataset(torch.utils.data.Dataset):
                 "sample": torch.tensor(i, dtype=torch.int64)}
 
 
+def mirror_channels(x: torch.Tensor, negate: tuple[int, ...]) -> torch.Tensor:
+    """A (C, H, W) crop mirrored left-right (a copy), with the channels ``negate`` (those holding a
+    camera-frame x) negated: the normal estimator's and the implicit surface's mirror augmentation
+    (``train.normals.mirror_normal_sample``, ``train.implicit.mirror_implicit_sample``)."""
+    out = torch.flip(x, dims=(-1,))
+    out[list(negate)] *= -1.0
+    return out
+
+
 def augment_channels(x: torch.Tensor, aug: CoarseAugment, rng: np.random.Generator) -> torch.Tensor:
     """Colour jitter and noise on the RGB channels and one-pixel mask morphology of a
     (5, S, S) input, drawn from ``rng`` (values stay in the input's ranges)."""

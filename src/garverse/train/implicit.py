@@ -75,11 +75,11 @@ from garverse.geometry.sampling import sample_surface
 from garverse.io.config_dict import dataclass_to_dict
 from garverse.io.synth_items import FineItem, SynthIndex
 from garverse.models.coarse import CoarseSource, CropBox, sample_source
-from garverse.models.implicit import (INPUT_CHANNELS, NORMAL_CHANNELS, POINT_CHANNELS, SDF_CHANNEL, CoarsePrior, ImplicitSurface, ImplicitSurfaceConfig,
-                                      coarse_prior, depth_reference_m, implicit_source, normals_source, query_features)
+from garverse.models.implicit import (INPUT_CHANNELS, NORMAL_CHANNELS, POINT_CHANNELS, SDF_CHANNEL, CoarsePrior,
+                                      ImplicitSurface, ImplicitSurfaceConfig, coarse_prior, depth_reference_m, implicit_source, normals_source, query_features)
 from garverse.models.normals import (LoadedNormalEstimator, load_normal_estimator, predict_normal_maps,
                                      shipped_normal_estimator)
-from garverse.train.coarse import CoarseAugment, augment_channels
+from garverse.train.coarse import CoarseAugment, augment_channels, mirror_channels
 from garverse.train.fine_data import BodyCache, cropped_views, open_synthesis, posed_coarse_garment, split_items
 from garverse.train.loop import SHIP, SMOKE, LrSchedule, TrainConfig, TrainResult, check_out_dir, seed_everything, train
 
@@ -223,8 +223,7 @@ def mirror_implicit_sample(image: torch.Tensor, points: torch.Tensor) -> tuple[t
     """The mirror image of an (image (11, S, S), points (N, 7)) sample (module docstring): the
     crop flipped left-right with the normals' x negated; the points' ``crop_x`` and ``coarse_dx``
     negated. Their occupancy is the same."""
-    image = torch.flip(image, dims=(-1,)).clone()
-    image[list(X_IMAGE_CHANNELS)] *= -1.0
+    image = mirror_channels(image, X_IMAGE_CHANNELS)
     points = points.clone()
     points[:, list(X_POINT_CHANNELS)] *= -1.0
     return image, points

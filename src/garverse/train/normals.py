@@ -41,7 +41,7 @@ from garverse.io.config_dict import dataclass_to_dict
 from garverse.io.synth_items import SynthIndex
 from garverse.models.coarse import CoarseSource, CropBox, coarse_source, sample_source, window_source
 from garverse.models.normals import NormalEstimator, NormalEstimatorConfig, angular_error_deg
-from garverse.train.coarse import CoarseAugment, augment_channels
+from garverse.train.coarse import CoarseAugment, augment_channels, mirror_channels
 from garverse.train.fine_data import cropped_views, open_synthesis, split_items
 from garverse.train.loop import SHIP, SMOKE, TrainConfig, TrainResult, check_out_dir, seed_everything, train
 
@@ -86,9 +86,7 @@ X_TARGET_CHANNELS = (0, 3)
 def mirror_normal_sample(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The mirror image of a (input (C, S, S), target (7, S, S)) sample: every channel flipped
     left-right, the two normal layers' x negated (module docstring)."""
-    x, y = torch.flip(x, dims=(-1,)), torch.flip(y, dims=(-1,)).clone()
-    y[list(X_TARGET_CHANNELS)] *= -1.0
-    return x, y
+    return mirror_channels(x, ()), mirror_channels(y, X_TARGET_CHANNELS)
 
 
 class NormalDataset(torch.utils.data.Dataset):
