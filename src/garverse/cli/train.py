@@ -79,7 +79,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def _add_mirror_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mirror", type=float, default=None, metavar="P",
                    help="probability that a training sample is mirrored left-right (normals' x negated; "
-                        "default: the preset's, 0.5; 0: never)")
+                        "default: the preset's; ship: 0, never)")
 
 
 def _mirrored(presets: dict, args: argparse.Namespace) -> tuple[dict, list[str]]:

@@ -139,8 +139,10 @@ class ImplicitTrainConfig:
     predicted_normals: float = 0.0
     """Probability that a training sample's normal maps are the estimator's rather than the truth
     (needs ``normal_model``)."""
-    mirror_probability: float = 0.5
-    """Probability that a training sample is mirrored (:func:`mirror_implicit_sample`); 0: never."""
+    mirror_probability: float = 0.0
+    """Probability that a training sample is mirrored (:func:`mirror_implicit_sample`); 0 (the ship preset): never.
+    Off so that the presets' commands remake the shipped networks, trained without it; trained with
+    0.5 neither network did better (session 17, docs/reconstruction.md)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.predicted_normals <= 1.0:
@@ -158,7 +160,8 @@ _SMOKE_MODEL = ImplicitSurfaceConfig(input_size=64, widths=(8, 8, 16, 24, 32), b
 IMPLICIT_PRESETS: dict[str, ImplicitTrainConfig] = {
     "smoke": ImplicitTrainConfig(train=SMOKE, model=_SMOKE_MODEL,
                                  sampling=ImplicitSampling(num_surface=600, num_band=300, num_uniform=100,
-                                                           points_per_sample=256)),
+                                                           points_per_sample=256),
+                                 mirror_probability=0.5),  # the mirror's code path under test
     "ship": ImplicitTrainConfig(normal_model="shipped", predicted_normals=1.0),
 }
 

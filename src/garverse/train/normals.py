@@ -63,8 +63,10 @@ class NormalTrainConfig:
     augment: CoarseAugment = field(default_factory=CoarseAugment)
     l1_weight: float = 1.0
     """Weight of the L1 term beside (1 - cos)."""
-    mirror_probability: float = 0.5
-    """Probability that a training sample is mirrored (:func:`mirror_normal_sample`); 0: never."""
+    mirror_probability: float = 0.0
+    """Probability that a training sample is mirrored (:func:`mirror_normal_sample`); 0 (the ship preset): never.
+    Off so that the presets' commands remake the shipped networks, trained without it; trained with
+    0.5 neither network did better (session 17, docs/reconstruction.md)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.mirror_probability <= 1.0:
@@ -74,7 +76,8 @@ class NormalTrainConfig:
 #: ``smoke``: a few steps of a tiny network (tests); ``ship``: the run to ship (docs/training.md).
 NORMAL_PRESETS: dict[str, NormalTrainConfig] = {
     "smoke": NormalTrainConfig(train=SMOKE, model=NormalEstimatorConfig(input_size=64, widths=(8, 8, 16, 24, 32),
-                                                                       decoder_width=16)),
+                                                                       decoder_width=16),
+                               mirror_probability=0.5),  # the mirror's code path under test
     "ship": NormalTrainConfig(),
 }
 
