@@ -140,9 +140,9 @@ class ImplicitTrainConfig:
     """Probability that a training sample's normal maps are the estimator's rather than the truth
     (needs ``normal_model``)."""
     mirror_probability: float = 0.0
-    """Probability that a training sample is mirrored (:func:`mirror_implicit_sample`); 0 (the ship preset): never.
-    Off so that the presets' commands remake the shipped networks, trained without it; trained with
-    0.5 neither network did better (session 17, docs/reconstruction.md)."""
+    """Probability that a training sample is mirrored (:func:`mirror_implicit_sample`); 0: never (the
+    ship preset: its command then remakes the shipped network, trained without it; trained with 0.5
+    neither this network nor the normal estimator did better, session 17, docs/reconstruction.md)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.predicted_normals <= 1.0:

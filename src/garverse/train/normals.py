@@ -64,9 +64,8 @@ class NormalTrainConfig:
     l1_weight: float = 1.0
     """Weight of the L1 term beside (1 - cos)."""
     mirror_probability: float = 0.0
-    """Probability that a training sample is mirrored (:func:`mirror_normal_sample`); 0 (the ship preset): never.
-    Off so that the presets' commands remake the shipped networks, trained without it; trained with
-    0.5 neither network did better (session 17, docs/reconstruction.md)."""
+    """Chance of a mirrored training sample (:func:`mirror_normal_sample`): off in the ship preset,
+    for the reason ``train.implicit.ImplicitTrainConfig.mirror_probability`` gives."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.mirror_probability <= 1.0:
