@@ -101,3 +101,52 @@ def test_pca_recovers_a_low_rank_family(tmp_path):
     assert np.allclose(loaded.decode(loaded.encode(garments[:2])), garments[:2])
     small = fit_pca("skirt", garments[:5])
     assert small.num_components == 4
+
+
+def test_transferred_offsets_on_one_triangle_are_hand_computed():
+    # D_T: one triangle in z = 0 with offsets 1, 2, 3 (x) at its corners.
+    d_t = np.array([[0.0, 0, 0], [1.0, 0, 0], [0.0, 1.0, 0]])
+    t = np.array([[1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])
+    faces = np.array([[0, 1, 2]])
+    targets = np.array([
+        [1 / 3, 1 / 3, 0.2],   # above the centroid: the mean offset
+        [-1.0, -1.0, 0.0],     # beyond corner 0: its offset
+        [0.5, -0.5, 0.0],      # beyond the middle of edge 0-1: their mean
+        [0.25, 0.5, -0.1],     # below an interior point: 0.25 of corner 1, 0.5 of corner 2
+    ])
+    got = compose.transfer_offsets(targets, d_t, faces, t)
+    want = np.array([2.0, 1.0, 1.5, 0.25 * 1 + 0.25 * 2 + 0.5 * 3])
+    assert np.allclose(got[:, 0], want, atol=1e-6) and np.allclose(got[:, 1:], 0.0)
+
+
+def test_transferred_offsets_of_the_pairs_own_garment_are_its_offsets():
+    # The paper's vertex-by-vertex transfer and ours agree on D_T itself, and an affine offset field
+    # is carried exactly to any point on D_T's surface.
+    tmpl = get_template("skirt").mesh
+    rng = np.random.default_rng(3)
+    a = rng.normal(scale=0.1, size=(3, 3))
+    b = rng.normal(scale=0.01, size=3)
+    t = tmpl.vertices @ a.T + b
+    assert np.allclose(compose.transfer_offsets(tmpl.vertices, tmpl.vertices, tmpl.faces, t), t, atol=1e-5)
+    f = rng.integers(tmpl.num_faces, size=200)
+    w = rng.dirichlet(np.ones(3), size=200)
+    on_surface = np.einsum("nk,nkd->nd", w, tmpl.vertices[tmpl.faces[f]])
+    got = compose.transfer_offsets(on_surface, tmpl.vertices, tmpl.faces, t)
+    assert np.allclose(got, on_surface @ a.T + b, atol=1e-5)
+
+
+def test_a_shorter_garment_takes_the_offsets_of_the_place_it_covers():
+    # A deformation that lifts only the lower half of a skirt (a hem flung up). A short skirt whose
+    # vertices cover the upper half, 5 mm outside the long one, gets none of it by closest point,
+    # where the paper's vertex-by-vertex transfer would give its hem the long hem's offset.
+    from garverse.geometry.normals import vertex_normals
+
+    tmpl = get_template("skirt")
+    v, faces = tmpl.mesh.vertices, tmpl.mesh.faces
+    z0 = np.percentile(v[:, 2], 50)
+    t = np.where(v[:, 2:3] < z0, np.array([0.0, 0.3, 0.2]), 0.0)
+    upper = v[:, 2] > z0 + 0.03
+    short = (v + 0.005 * vertex_normals(v, faces))[upper]
+    assert np.abs(compose.transfer_offsets(short, v, faces, t)).max() < 1e-9
+    hem = tmpl.boundary("hem").vertex_indices
+    assert np.allclose(t[hem], [0.0, 0.3, 0.2])

@@ -140,6 +140,7 @@ def test_resume_with_other_seed_is_refused(run_dir):
     ("camera", dataclasses.replace(CONFIG.camera, width=96, height=96)),
     ("appearance", dataclasses.replace(CONFIG.appearance, background_weights=(("flat", 1.0),))),
     ("phenotypes", dataclasses.replace(CONFIG.phenotypes, age=(0.5, 0.6))),
+    ("deformation_transfer", "index"),
 ])
 def test_resume_with_other_distribution_is_refused(run_dir, field, value):
     root, _ = run_dir
@@ -147,6 +148,15 @@ def test_resume_with_other_distribution_is_refused(run_dir, field, value):
     with pytest.raises(ValueError, match=rf"another configuration \(differs in \['{field}'\]\)"):
         run_synth(dataclasses.replace(CONFIG, **{field: value}), root)
     assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
+
+
+def test_a_config_from_before_the_deformation_transfer_composed_by_index():
+    d = dataclasses.asdict(CONFIG)
+    assert SynthConfig.from_dict(json.loads(json.dumps(d))).deformation_transfer == "nearest"
+    del d["deformation_transfer"]
+    assert SynthConfig.from_dict(json.loads(json.dumps(d))).deformation_transfer == "index"
+    with pytest.raises(ValueError, match="deformation_transfer must be one of"):
+        dataclasses.replace(CONFIG, deformation_transfer="closest")
 
 
 def test_resume_of_older_schema_is_refused(run_dir, tmp_path):

@@ -7,6 +7,13 @@ All garments of a category share the template topology, so every operation is pe
     T   = LBS^-1(D_F) - D_T                       (Eq. 3) deformation offsets in the rest space
     M_D = LBS(M_L + B~_s(M_L, beta) + T)          (Eq. 2 with Eqs. 7-8, 10)
 
+The paper adds T to M_L vertex by vertex. A vertex of the shared topology sits at different places
+on the body in different styles (a short dress's hem vertex at the thigh, a long one's at the shin),
+so a long dress's sitting drape, where the skirt hangs from the knees, becomes a sail behind a short
+dress. :func:`transfer_offsets` instead reads T at the point of D_T closest to each vertex of the
+shaped M_L (not in the paper; ``SynthConfig.deformation_transfer``): the same as the paper's for the
+pair's own style, and the deformation of the place on the body for another.
+
 D_T lives on the T-posed body of shape beta, while M_L is worn on the mean body; B~_s carries M_L
 onto the shaped body before the offsets are added (the paper's SMPL-shape transfer). LBS uses the
 garment weights W~ = w(M_L) W transferred from the body (Eq. 10); LBS^-1 of D_F uses D_T's weights.
@@ -50,6 +57,37 @@ def deformation_offsets(d_rest: np.ndarray, d_posed: np.ndarray, skin_weights: n
     """
     unposed = inverse_lbs(_to_torch(d_posed)[None], _to_torch(skin_weights), _to_torch(bone_transforms)[None])[0]
     return unposed.numpy() - np.asarray(d_rest, dtype=np.float64)
+
+
+def transfer_offsets(target_rest: np.ndarray, source_rest: np.ndarray, source_faces: np.ndarray,
+                     source_offsets: np.ndarray) -> np.ndarray:
+    """Deformation offsets T of a pair (D_T, T) carried to another garment by closest point.
+
+    Args:
+        target_rest: (N, 3) the garment receiving the offsets, on the same shaped rest body as D_T
+            (M_L + B~_s), world metres.
+        source_rest: (V, 3) D_T; source_faces: (F, 3) its faces.
+        source_offsets: (V, 3) T on D_T's vertices (:func:`deformation_offsets`).
+    Returns:
+        (N, 3) float64: at each target vertex, T interpolated barycentrically at the closest point of
+        D_T (linear in T; a vertex of D_T itself gets its own offset).
+    """
+    import trimesh
+
+    from garverse.geometry.nearest import MeshProximity
+
+    src_v = np.asarray(source_rest, np.float64)
+    src_f = np.asarray(source_faces, np.int64)
+    cp = MeshProximity(src_v, src_f).closest_exact(target_rest)
+    tri = src_f[cp.face_indices]
+    # trimesh's barycentric solve (Ericson's method); weights clipped onto the triangle, since the
+    # closest point lies on it up to round-off.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bary = trimesh.triangles.points_to_barycentric(src_v[tri], cp.points)
+    bary = np.clip(np.nan_to_num(bary, nan=1.0 / 3.0), 0.0, 1.0)  # a degenerate face: its centroid
+    total = bary.sum(1, keepdims=True)
+    bary = np.where(total > 0, bary / np.where(total > 0, total, 1.0), 1.0 / 3.0)
+    return np.einsum("nk,nkd->nd", bary, np.asarray(source_offsets, np.float64)[tri])
 
 
 def compose_fine(detailed_rest: np.ndarray, shape_displacement: np.ndarray, offsets: np.ndarray,

@@ -47,6 +47,25 @@ def transfer_to_body(vertices_mean: np.ndarray, faces: np.ndarray, target: BodyC
     return shaped, tr.skin_weights
 
 
+def shape_to_body(vertices_mean: np.ndarray, faces: np.ndarray, ctx: BodyContext, smooth_iterations: int,
+                  skinning: SkinningTransfer | None = None) -> tuple[np.ndarray, SkinningTransfer]:
+    """G + B~_s(beta) (Eq. 8) of a mean-body garment, and the skinning transfer it used.
+
+    Args: as :func:`pose_garment`'s. Returns:
+        ((N, 3) float64 garment on the shaped rest body, not pushed out of it; the transfer, whose
+        ``skin_weights`` are W~ of Eq. 10).
+    """
+    disp, tr = _shape_displacement(vertices_mean, faces, ctx, smooth_iterations, skinning)
+    return np.asarray(vertices_mean, np.float64) + disp, tr
+
+
+def _shape_displacement(vertices_mean, faces, ctx, smooth_iterations, skinning):
+    mean = mean_body_context()
+    tr = skinning if skinning is not None else transfer_skinning(vertices_mean, faces, mean.vertices_rest,
+                                                                 mean.skin_weights, smooth_iterations)
+    return tr.transfer_displacement(ctx.vertices_rest - mean.vertices_rest), tr
+
+
 def pose_garment(vertices_mean: np.ndarray, faces: np.ndarray, ctx: BodyContext, bone_transforms: torch.Tensor,
                  offsets: np.ndarray | None, smooth_iterations: int,
                  skinning: SkinningTransfer | None = None) -> np.ndarray:
@@ -63,10 +82,7 @@ def pose_garment(vertices_mean: np.ndarray, faces: np.ndarray, ctx: BodyContext,
     Returns:
         (N, 3) float64 posed garment, world metres (not yet pushed out of the body).
     """
-    mean = mean_body_context()
-    tr = skinning if skinning is not None else transfer_skinning(vertices_mean, faces, mean.vertices_rest,
-                                                                 mean.skin_weights, smooth_iterations)
-    shape_disp = tr.transfer_displacement(ctx.vertices_rest - mean.vertices_rest)
+    shape_disp, tr = _shape_displacement(vertices_mean, faces, ctx, smooth_iterations, skinning)
     t = np.zeros_like(vertices_mean) if offsets is None else offsets
     return compose_fine(vertices_mean, shape_disp, t, tr.skin_weights, bone_transforms.double().numpy())
 

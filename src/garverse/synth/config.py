@@ -17,6 +17,9 @@ from garverse.sim.config import DEFORM_FAST, DRAPE_FAST, TEST, WRINKLE_FAST, Sim
 #: and ``appearance``; render views gained the garment's back layer (render-set schema 2).
 SYNTH_SCHEMA_VERSION = 2
 
+#: Ways of carrying a deformation pair's offsets T to a fine sample (``SynthConfig.deformation_transfer``).
+DEFORMATION_TRANSFERS = ("index", "nearest")
+
 
 @dataclass(frozen=True)
 class SynthConfig:
@@ -62,6 +65,11 @@ class SynthConfig:
     """Body keyframes from rest to the target pose in a deformation simulation."""
     with_other_garments: bool = True
     """Render fine samples with a garment of a complementary category worn with them."""
+    deformation_transfer: str = "nearest"
+    """How a deformation pair's offsets T reach a fine sample's M_L (docs/dataset.md): ``"index"``,
+    vertex by vertex (the paper's Eq. 2), or ``"nearest"``, read at the closest point of D_T
+    (``garment.compose.transfer_offsets``; since session 18). A run written before the field has
+    ``"index"`` (:meth:`from_dict`)."""
     phenotypes: PhenotypeRanges = ADULTS
     """Ranges of the sampled bodies' anny phenotypes (deformation database)."""
     drape: SimConfig = field(default_factory=lambda: DRAPE_FAST)
@@ -81,6 +89,9 @@ class SynthConfig:
             raise ValueError("test_fraction must be in (0, 1)")
         if self.renders_per_sample < 0 or self.camera.width < 32:
             raise ValueError("renders_per_sample must be >= 0 and image_size >= 32")
+        if self.deformation_transfer not in DEFORMATION_TRANSFERS:
+            raise ValueError(f"deformation_transfer must be one of {DEFORMATION_TRANSFERS}, "
+                             f"got {self.deformation_transfer!r}")
         if self.camera.width != self.camera.height:
             raise ValueError(f"renders are square: camera width {self.camera.width} != height {self.camera.height}")
 
@@ -95,8 +106,9 @@ class SynthConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "SynthConfig":
-        """Inverse of ``dataclasses.asdict`` after a JSON round trip (a manifest's ``config``)."""
-        return dataclass_from_dict(cls, d)
+        """Inverse of ``dataclasses.asdict`` after a JSON round trip (a manifest's ``config``). A
+        config written before ``deformation_transfer`` existed composed its samples by ``"index"``."""
+        return dataclass_from_dict(cls, {"deformation_transfer": "index", **d})
 
     def count(self, database: str) -> int:
         if database == "fine":

@@ -27,7 +27,7 @@ from garverse.core.categories import category_spec
 from garverse.core.mesh import TriMesh
 from garverse.garment.bodyfit import body_context, mean_body_context
 from garverse.garment import compose
-from garverse.garment.posing import pose_garment, resolve_collisions, transfer_to_body
+from garverse.garment.posing import pose_garment, resolve_collisions, shape_to_body, transfer_to_body
 from garverse.garment.program import run_program
 from garverse.garment.skinning import transfer_skinning
 from garverse.garment.style import style_space
@@ -236,6 +236,7 @@ class DeformationContext:
     ctx: object
     bone_transforms: torch.Tensor
     offsets: np.ndarray
+    d_rest: np.ndarray
     body_posed: np.ndarray
     others: tuple[TriMesh, ...]
 
@@ -272,9 +273,10 @@ def _deformation_context(root: str, category: str, dfm: int, smooth_iterations: 
         tmpl = get_template(companion)
         other = pose_garment(tmpl.mesh.vertices, tmpl.mesh.faces, ctx, bone_t, None, smooth_iterations)
         others.append(TriMesh(resolve_collisions(other, body_posed, ctx.faces), tmpl.mesh.faces))
-    for a in (offsets, body_posed):
+    for a in (offsets, d_rest, body_posed):
         a.setflags(write=False)  # shared by every sample of this worker that draws the item
-    return DeformationContext(body_params, body_json["pose_kind"], ctx, bone_t, offsets, body_posed, tuple(others))
+    return DeformationContext(body_params, body_json["pose_kind"], ctx, bone_t, offsets, d_rest, body_posed,
+                              tuple(others))
 
 
 def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -> dict:
@@ -304,7 +306,11 @@ def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -
     dfm = int(rng.integers(config.count("deformation")))
     dc = _deformation_context(str(Path(root).resolve()), category, dfm, config.skin_smoothing_iterations,
                               config.with_other_garments)
-    m_d = pose_garment(m_l, faces, dc.ctx, dc.bone_transforms, dc.offsets, config.skin_smoothing_iterations)
+    offsets, skinning = dc.offsets, None
+    if config.deformation_transfer == "nearest":
+        shaped, skinning = shape_to_body(m_l, faces, dc.ctx, config.skin_smoothing_iterations)
+        offsets = compose.transfer_offsets(shaped, dc.d_rest, faces, dc.offsets)
+    m_d = pose_garment(m_l, faces, dc.ctx, dc.bone_transforms, offsets, config.skin_smoothing_iterations, skinning)
     m_d = resolve_collisions(m_d, dc.body_posed, dc.ctx.faces)
     body_params, pose_kind, body_posed, others = dc.body_params, dc.pose_kind, dc.body_posed, list(dc.others)
 
