@@ -37,7 +37,7 @@ def main() -> int:
     from garverse.io.atomic import write_json
     from garverse.io.checkpoint import load_checkpoint, save_checkpoint
     from garverse.models.coarse import (CoarseEstimatorConfig, file_sha256, load_coarse_estimator, strip_pca)
-    from garverse.synth.config import SYNTH_SCHEMA_VERSION
+    from garverse.synth.config import SYNTH_SCHEMA_VERSION, transfer_flag
 
     configure_threads()
     run, synth = Path(args.run), Path(args.synth)
@@ -90,7 +90,8 @@ def main() -> int:
     write_json(out_dir / "provenance.json", {
         "file": shipped.name, "bytes": shipped.stat().st_size, "made_by": command,
         "trained_by": metadata.get("command"), "trained_on": str(synth),
-        "synthesis": "garverse synth --preset train --out runs/train (databases unpacked from data/lod)",
+        "synthesis": f"garverse synth --preset train --out runs/train{transfer_flag(synth_manifest['config'])} "
+                     "(databases unpacked from data/lod)",
         "steps": metadata.get("steps"), "seed": metadata.get("seed"),
         "final": {k: metadata.get(k) for k in ("final_train_loss", "final_val_loss", "metrics")},
         "seconds_per_step": manifest.get("result", {}).get("seconds_per_step"), "pca_sha256": digests,

@@ -22,6 +22,15 @@ ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT / "src" / "garverse" / "assets"
 
 
+def _transfer_flag(data) -> str:
+    from garverse.synth.config import transfer_flag
+
+    try:
+        return transfer_flag(json.loads((Path(data) / "manifest.json").read_text())["config"])
+    except (OSError, KeyError, TypeError, ValueError):  # no synthesis there any more: say nothing
+        return ""
+
+
 def main() -> int:
     from garverse.recon.fine import SHIPPED_FINE_MODELS
 
@@ -62,8 +71,8 @@ def main() -> int:
         "made_by": meta.get("command"),
         "code_commit": commit,
         "data": {"synthesis": Path(meta.get("data", "")).name,
-                 "made_by": f"garverse synth --preset train --out runs/{Path(meta.get('data', '')).name} "
-                            "(the databases unpacked from data/lod)"},
+                 "made_by": f"garverse synth --preset train --out runs/{Path(meta.get('data', '')).name}"
+                            f"{_transfer_flag(meta.get('data'))} (the databases unpacked from data/lod)"},
         "data_counts": {k: meta[k] for k in ("train_samples", "val_samples", "categories") if k in meta},
         "seed": meta.get("seed"), "steps": steps,
         "parameters": sum(t.numel() for t in loaded.model.parameters()),

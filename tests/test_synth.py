@@ -16,7 +16,7 @@ from garverse.io.mesh_io import read_mesh
 from garverse.io.render_view import read_render_view
 from garverse.io.synth_items import DeformationItem, DetailItem, FineItem, StyleItem, read_synth_index
 from garverse.synth import items as synth_items
-from garverse.synth.config import DATABASES, SYNTH_SCHEMA_VERSION, SynthConfig
+from garverse.synth.config import DATABASES, SYNTH_SCHEMA_VERSION, SynthConfig, transfer_flag
 from garverse.synth.runner import run_synth
 
 from conftest import MINI_SYNTH_CATEGORY as CATEGORY, mini_synth_config
@@ -153,8 +153,10 @@ def test_resume_with_other_distribution_is_refused(run_dir, field, value):
 def test_a_config_from_before_the_deformation_transfer_composed_by_index():
     d = dataclasses.asdict(CONFIG)
     assert SynthConfig.from_dict(json.loads(json.dumps(d))).deformation_transfer == "nearest"
+    assert transfer_flag(d) == ""
     del d["deformation_transfer"]
     assert SynthConfig.from_dict(json.loads(json.dumps(d))).deformation_transfer == "index"
+    assert transfer_flag(d) == " --deformation-transfer index"  # the flag that remakes such a run
     with pytest.raises(ValueError, match="deformation_transfer must be one of"):
         dataclasses.replace(CONFIG, deformation_transfer="closest")
 
@@ -208,6 +210,9 @@ def test_cli_bad_input(tmp_path, capsys):
     assert "count must be positive" in capsys.readouterr().err
     assert cli_main(["synth", "--preset", "mini", "--image-size", "16", "--out", str(tmp_path / "b")]) == 2
     assert "image_size >= 32" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli_main(["synth", "--preset", "mini", "--deformation-transfer", "closest", "--out", str(tmp_path / "b")])
+    assert e.value.code == 2 and "invalid choice: 'closest'" in capsys.readouterr().err
     blocker = tmp_path / "file"
     blocker.write_text("x")
     assert cli_main(["synth", "--preset", "mini", "--out", str(blocker / "sub")]) == 2

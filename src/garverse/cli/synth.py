@@ -24,6 +24,10 @@ def add_parser(sub) -> None:
     p.add_argument("--pack", default=None, metavar="DIR|none",
                    help="packed simulated databases to unpack instead of simulating (scripts/pack_lod.py); "
                         "default for --preset train: the repository's data/lod; 'none' simulates everything")
+    p.add_argument("--deformation-transfer", choices=["nearest", "index"], default=None,
+                   help="how the deformation pairs' offsets reach the fine samples: nearest (the default since "
+                        "session 18: at the closest point of D_T) or index (vertex by vertex, the paper's Eq. 2; "
+                        "the data of networks trained before session 18)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
@@ -39,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
         changes["categories"] = tuple(validate_category(c) for c in args.category)
     if args.count is not None:
         changes["num_fine"] = args.count
+    if args.deformation_transfer is not None:
+        changes["deformation_transfer"] = args.deformation_transfer
     cfg = dataclasses.replace(cfg, **changes)
     if args.image_size is not None:
         cfg = cfg.with_image_size(args.image_size)

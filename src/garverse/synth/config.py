@@ -119,6 +119,13 @@ class SynthConfig:
         return max(1, round(ratio * self.num_fine))
 
 
+def transfer_flag(config_dict: dict) -> str:
+    """The ``garverse synth`` flag that remakes the deformation transfer of a run's manifest
+    ``config`` (``""`` for the default), for the provenance of networks trained on it."""
+    transfer = SynthConfig.from_dict(config_dict).deformation_transfer
+    return "" if transfer == SynthConfig.deformation_transfer else f" --deformation-transfer {transfer}"
+
+
 #: Shipped defaults: a small dataset of every category with 512 px renders.
 DEFAULT = SynthConfig()
 
