@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from garverse.body.anny_body import inverse_lbs, lbs
+from garverse.geometry.nearest import MeshProximity
 
 
 def interpolate_styles(style_garments: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -74,8 +75,6 @@ def transfer_offsets(target_rest: np.ndarray, source_rest: np.ndarray, source_fa
     """
     import trimesh
 
-    from garverse.geometry.nearest import MeshProximity
-
     src_v = np.asarray(source_rest, np.float64)
     src_f = np.asarray(source_faces, np.int64)
     cp = MeshProximity(src_v, src_f).closest_exact(target_rest)
@@ -85,8 +84,7 @@ def transfer_offsets(target_rest: np.ndarray, source_rest: np.ndarray, source_fa
     with np.errstate(divide="ignore", invalid="ignore"):
         bary = trimesh.triangles.points_to_barycentric(src_v[tri], cp.points)
     bary = np.clip(np.nan_to_num(bary, nan=1.0 / 3.0), 0.0, 1.0)  # a degenerate face: its centroid
-    total = bary.sum(1, keepdims=True)
-    bary = np.where(total > 0, bary / np.where(total > 0, total, 1.0), 1.0 / 3.0)
+    bary /= bary.sum(1, keepdims=True)  # the weights sum to 1 before the clip, so this stays >= 1
     return np.einsum("nk,nkd->nd", bary, np.asarray(source_offsets, np.float64)[tri])
 
 

@@ -223,7 +223,8 @@ def make_deformation_item(config: SynthConfig, category: str, index: int, root: 
 @dataclass(frozen=True, eq=False)
 class DeformationContext:
     """What every fine sample drawing one deformation item shares: its body (parameters, rest
-    context, bone transforms, posed vertices), its offsets T (Eq. 3) and the posed companion garments.
+    context, bone transforms, posed vertices), its rest garment D_T and offsets T (Eq. 3), and the posed
+    companion garments.
 
     All of it depends only on the deformation item and the run's settings, so one worker computes
     it once per deformation item (:func:`_deformation_context`) rather than once per fine sample
