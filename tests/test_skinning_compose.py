@@ -135,6 +135,28 @@ def test_transferred_offsets_of_the_pairs_own_garment_are_its_offsets():
     assert np.allclose(got, on_surface @ a.T + b, atol=1e-5)
 
 
+def test_smoothing_the_offsets_keeps_constants_and_halves_a_jump_on_a_fan():
+    # A fan of 4 triangles around vertex 0: neighbours of 0 are 1..4; each rim vertex has 0 and two
+    # rim neighbours. T = 1 (x) at the centre only: one step gives the centre (1 + 0) / 2 = 0.5 and
+    # each rim vertex (0 + 1/3) / 2 = 1/6 (its neighbours: the centre and two rim vertices).
+    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]])
+    t = np.zeros((5, 3))
+    t[0, 0] = 1.0
+    one = compose.smooth_offsets(t, faces, 1)
+    assert np.allclose(one[:, 0], [0.5, 1 / 6, 1 / 6, 1 / 6, 1 / 6]) and np.allclose(one[:, 1:], 0.0)
+    assert np.array_equal(compose.smooth_offsets(t, faces, 0), t)
+    tmpl = get_template("coat").mesh
+    const = np.tile([0.01, -0.02, 0.03], (tmpl.num_vertices, 1))
+    assert np.allclose(compose.smooth_offsets(const, tmpl.faces, 5), const, atol=1e-12)
+    # A spike (one vertex read from another layer) shrinks, and the field's sum moves little.
+    spike = np.zeros((tmpl.num_vertices, 3))
+    spike[100, 2] = 0.05
+    got = compose.smooth_offsets(spike, tmpl.faces, 5)
+    assert got[100, 2] < 0.25 * 0.05 and np.abs(got).max() == got[100, 2]
+    with pytest.raises(ValueError, match=">= 0"):
+        compose.smooth_offsets(t, faces, -1)
+
+
 def test_a_shorter_garment_takes_the_offsets_of_the_place_it_covers():
     # A deformation that lifts only the lower half of a skirt (a hem flung up). A short skirt whose
     # vertices cover the upper half, 5 mm outside the long one, gets none of it by closest point,

@@ -7,6 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
+from scipy.ndimage import binary_dilation
 
 from garverse.cli.main import main as cli_main
 from garverse.garment.templates import get_template
@@ -141,6 +142,7 @@ def test_resume_with_other_seed_is_refused(run_dir):
     ("appearance", dataclasses.replace(CONFIG.appearance, background_weights=(("flat", 1.0),))),
     ("phenotypes", dataclasses.replace(CONFIG.phenotypes, age=(0.5, 0.6))),
     ("deformation_transfer", "index"),
+    ("transfer_smoothing_iterations", 0),
 ])
 def test_resume_with_other_distribution_is_refused(run_dir, field, value):
     root, _ = run_dir
@@ -159,6 +161,18 @@ def test_a_config_from_before_the_deformation_transfer_composed_by_index():
     assert transfer_flag(d) == " --deformation-transfer index"  # the flag that remakes such a run
     with pytest.raises(ValueError, match="deformation_transfer must be one of"):
         dataclasses.replace(CONFIG, deformation_transfer="closest")
+
+
+def test_a_config_from_before_the_transfer_smoothing_did_not_smooth():
+    d = dataclasses.asdict(CONFIG)
+    assert SynthConfig.from_dict(json.loads(json.dumps(d))).transfer_smoothing_iterations == 5
+    del d["transfer_smoothing_iterations"]
+    assert SynthConfig.from_dict(json.loads(json.dumps(d))).transfer_smoothing_iterations == 0
+    assert transfer_flag(d) == " --transfer-smoothing 0"  # session 18's data
+    d["deformation_transfer"] = "index"  # smoothing applies to the closest-point transfer only
+    assert transfer_flag(d) == " --deformation-transfer index"
+    with pytest.raises(ValueError, match="transfer_smoothing_iterations must be >= 0"):
+        dataclasses.replace(CONFIG, transfer_smoothing_iterations=-1)
 
 
 def test_resume_of_older_schema_is_refused(run_dir, tmp_path):
@@ -195,10 +209,13 @@ def test_readers_read_the_synthesis(run_dir):
     assert amodal.sum() > 0 and np.array_equal(view.depth_garment_back > 0, amodal)
     assert np.all(view.depth_garment_back[amodal] >= view.depth_garment_front[amodal])
     assert np.array_equal(view.mask_visible, view.labels == 2) and not (view.mask_visible & ~amodal).any()
-    # The camera in the view sees the posed garment where the amodal mask is.
+    # The camera in the view sees the posed garment where the amodal mask is: every vertex projects
+    # into the mask or next to it (at 64 px a tenth of the vertices lie on the silhouette's edge,
+    # between pixel centres that the garment does not cover).
     uv, z = view.camera.project(fine.garment_posed.vertices)
     px = np.clip(np.floor(uv).astype(int), 0, 63)
-    assert np.all(z > 0) and amodal[px[:, 1], px[:, 0]].mean() > 0.9
+    near_mask = binary_dilation(amodal, iterations=1)
+    assert np.all(z > 0) and near_mask[px[:, 1], px[:, 0]].mean() > 0.99 and amodal[px[:, 1], px[:, 0]].mean() > 0.8
     assert sorted(p.name for p in (index.item_dir("fine", CATEGORY, 0) / fine.views[0]).iterdir()) == \
         sorted(RENDER_SET_FILES.as_dict().values())
 

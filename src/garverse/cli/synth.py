@@ -28,6 +28,9 @@ def add_parser(sub) -> None:
                    help="how the deformation pairs' offsets reach the fine samples: nearest (the default since "
                         "session 18: at the closest point of D_T) or index (vertex by vertex, the paper's Eq. 2; "
                         "the data of networks trained before session 18)")
+    p.add_argument("--transfer-smoothing", type=int, default=None, metavar="N",
+                   help="with --deformation-transfer nearest: smoothing steps of the carried offsets "
+                        "(default 5 since session 19; 0 is the session-18 data)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
@@ -45,6 +48,8 @@ def run(args: argparse.Namespace) -> int:
         changes["num_fine"] = args.count
     if args.deformation_transfer is not None:
         changes["deformation_transfer"] = args.deformation_transfer
+    if args.transfer_smoothing is not None:
+        changes["transfer_smoothing_iterations"] = args.transfer_smoothing
     cfg = dataclasses.replace(cfg, **changes)
     if args.image_size is not None:
         cfg = cfg.with_image_size(args.image_size)

@@ -12,7 +12,10 @@ on the body in different styles (a short dress's hem vertex at the thigh, a long
 so a long dress's sitting drape, where the skirt hangs from the knees, becomes a sail behind a short
 dress. :func:`transfer_offsets` instead reads T at the point of D_T closest to each vertex of the
 shaped M_L (not in the paper; ``SynthConfig.deformation_transfer``): the same as the paper's for the
-pair's own style, and the deformation of the place on the body for another.
+pair's own style, and the deformation of the place on the body for another. Where two layers of D_T
+lie close (a lapel over the chest, a collar), neighbouring vertices can read their offsets from
+different layers; :func:`smooth_offsets` then evens the carried field over the garment
+(``SynthConfig.transfer_smoothing_iterations``; not in the paper either).
 
 D_T lives on the T-posed body of shape beta, while M_L is worn on the mean body; B~_s carries M_L
 onto the shaped body before the offsets are added (the paper's SMPL-shape transfer). LBS uses the
@@ -86,6 +89,29 @@ def transfer_offsets(target_rest: np.ndarray, source_rest: np.ndarray, source_fa
     bary = np.clip(np.nan_to_num(bary, nan=1.0 / 3.0), 0.0, 1.0)  # a degenerate face: its centroid
     bary /= bary.sum(1, keepdims=True)  # the weights sum to 1 before the clip, so this stays >= 1
     return np.einsum("nk,nkd->nd", bary, np.asarray(source_offsets, np.float64)[tri])
+
+
+def smooth_offsets(offsets: np.ndarray, faces: np.ndarray, iterations: int) -> np.ndarray:
+    """Even a carried offset field over the garment: ``iterations`` steps of T <- (T + mean of the
+    one-ring neighbours' T) / 2, the neighbours along the garment's own edges. Constant fields are kept; a field that jumps between neighbours (offsets
+    read from two layers of D_T) is spread over a few rings. 0 iterations return T unchanged.
+    """
+    if iterations < 0:
+        raise ValueError(f"smoothing iterations must be >= 0, got {iterations}")
+    t = np.array(offsets, np.float64)
+    if iterations == 0:
+        return t
+    import igl
+    import scipy.sparse
+
+    # libigl's symmetric vertex adjacency (trimesh's equal-weight Laplacian reads the faces' directed
+    # edges, so a vertex on an open boundary loses one of its two boundary neighbours).
+    adjacency = igl.adjacency_matrix(np.asarray(faces, np.int64)).astype(np.float64).tocsr()
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    mean_of_neighbours = scipy.sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency
+    for _ in range(int(iterations)):
+        t = 0.5 * (t + mean_of_neighbours @ t)
+    return t
 
 
 def compose_fine(detailed_rest: np.ndarray, shape_displacement: np.ndarray, offsets: np.ndarray,

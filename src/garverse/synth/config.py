@@ -70,6 +70,10 @@ class SynthConfig:
     vertex by vertex (the paper's Eq. 2), or ``"nearest"``, read at the closest point of D_T
     (``garment.compose.transfer_offsets``; since session 18). A run written before the field has
     ``"index"`` (:meth:`from_dict`)."""
+    transfer_smoothing_iterations: int = 5
+    """With ``"nearest"``: steps of ``garment.compose.smooth_offsets`` on the carried offsets, which
+    mend the spikes where two layers of D_T lie close (since session 19; a run written before the
+    field has 0)."""
     phenotypes: PhenotypeRanges = ADULTS
     """Ranges of the sampled bodies' anny phenotypes (deformation database)."""
     drape: SimConfig = field(default_factory=lambda: DRAPE_FAST)
@@ -92,6 +96,8 @@ class SynthConfig:
         if self.deformation_transfer not in DEFORMATION_TRANSFERS:
             raise ValueError(f"deformation_transfer must be one of {DEFORMATION_TRANSFERS}, "
                              f"got {self.deformation_transfer!r}")
+        if self.transfer_smoothing_iterations < 0:
+            raise ValueError(f"transfer_smoothing_iterations must be >= 0, got {self.transfer_smoothing_iterations}")
         if self.camera.width != self.camera.height:
             raise ValueError(f"renders are square: camera width {self.camera.width} != height {self.camera.height}")
 
@@ -107,8 +113,9 @@ class SynthConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "SynthConfig":
         """Inverse of ``dataclasses.asdict`` after a JSON round trip (a manifest's ``config``). A
-        config written before ``deformation_transfer`` existed composed its samples by ``"index"``."""
-        return dataclass_from_dict(cls, {"deformation_transfer": "index", **d})
+        config written before ``deformation_transfer`` existed composed its samples by ``"index"``,
+        and one written before ``transfer_smoothing_iterations`` did not smooth."""
+        return dataclass_from_dict(cls, {"deformation_transfer": "index", "transfer_smoothing_iterations": 0, **d})
 
     def count(self, database: str) -> int:
         if database == "fine":
@@ -120,10 +127,16 @@ class SynthConfig:
 
 
 def transfer_flag(config_dict: dict) -> str:
-    """The ``garverse synth`` flag that remakes the deformation transfer of a run's manifest
-    ``config`` (``""`` for the default), for the provenance of networks trained on it."""
-    transfer = SynthConfig.from_dict(config_dict).deformation_transfer
-    return "" if transfer == SynthConfig.deformation_transfer else f" --deformation-transfer {transfer}"
+    """The ``garverse synth`` flags that remake the deformation transfer of a run's manifest
+    ``config`` (``""`` for the defaults), for the provenance of networks trained on it."""
+    cfg = SynthConfig.from_dict(config_dict)
+    flags = ""
+    if cfg.deformation_transfer != SynthConfig.deformation_transfer:
+        flags += f" --deformation-transfer {cfg.deformation_transfer}"
+    if (cfg.deformation_transfer == "nearest"
+            and cfg.transfer_smoothing_iterations != SynthConfig.transfer_smoothing_iterations):
+        flags += f" --transfer-smoothing {cfg.transfer_smoothing_iterations}"
+    return flags
 
 
 #: Shipped defaults: a small dataset of every category with 512 px renders.

@@ -311,6 +311,7 @@ def make_fine_item(config: SynthConfig, category: str, index: int, root: Path) -
     if config.deformation_transfer == "nearest":
         shaped, skinning = shape_to_body(m_l, faces, dc.ctx, config.skin_smoothing_iterations)
         offsets = compose.transfer_offsets(shaped, dc.d_rest, faces, dc.offsets)
+        offsets = compose.smooth_offsets(offsets, faces, config.transfer_smoothing_iterations)
     m_d = pose_garment(m_l, faces, dc.ctx, dc.bone_transforms, offsets, config.skin_smoothing_iterations, skinning)
     m_d = resolve_collisions(m_d, dc.body_posed, dc.ctx.faces)
     body_params, pose_kind, body_posed, others = dc.body_params, dc.pose_kind, dc.body_posed, list(dc.others)
