@@ -30,11 +30,6 @@ def _edge_lengths(vertices: np.ndarray, edges: np.ndarray) -> np.ndarray:
     return np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
 
 
-def _area(vertices: np.ndarray, faces: np.ndarray) -> float:
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
-
-
 def _parse_variant(text: str) -> tuple[str, int]:
     name, _, steps = text.partition(":")
     if name not in ("index", "nearest"):
@@ -53,6 +48,8 @@ def main(argv=None) -> int:
 
     from garverse.garment import compose
     from garverse.garment.posing import pose_garment, resolve_collisions, shape_to_body
+    from garverse.geometry.normals import face_areas
+    from garverse.geometry.topology import unique_edges
     from garverse.io.layout import DETAIL_FILES, item_dir
     from garverse.io.mesh_io import read_mesh
     from garverse.io.synth_items import read_synth_index
@@ -78,10 +75,10 @@ def main(argv=None) -> int:
         for i in range(min(args.per_category, index.counts["fine"][cat])):
             item = index.read_item("fine", cat, i)
             faces = item.garment_posed.faces
-            edges = np.unique(np.sort(np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1), axis=0)
+            edges = unique_edges(faces)
             m_p = posed_coarse_garment(item, smooth).vertices
             len_p = np.maximum(_edge_lengths(m_p, edges), 1e-9)
-            area_p = _area(m_p, faces)
+            area_p = face_areas(m_p, faces).sum()
             src = item.sources
             styles = np.stack([load_style(index.root, cat, s) for s in src.style])
             m_c = compose.interpolate_styles(styles, np.asarray(src.style_weights))
@@ -100,7 +97,7 @@ def main(argv=None) -> int:
                 if (name, steps) == own:
                     stored_err.append(np.linalg.norm(m_d - item.garment_posed.vertices, axis=1).max() * 1000)
                 s = _edge_lengths(m_d, edges) / len_p
-                rows[(name, steps)].append((_area(m_d, faces) / area_p, *np.quantile(s, [0.99, 0.999]), s.max(),
+                rows[(name, steps)].append((face_areas(m_d, faces).sum() / area_p, *np.quantile(s, [0.99, 0.999]), s.max(),
                                             100 * float((s > 1.5).mean())))
         for v, vals in rows.items():
             med = np.median(np.asarray(vals), axis=0)

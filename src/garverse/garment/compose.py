@@ -93,20 +93,21 @@ def transfer_offsets(target_rest: np.ndarray, source_rest: np.ndarray, source_fa
 
 def smooth_offsets(offsets: np.ndarray, faces: np.ndarray, iterations: int) -> np.ndarray:
     """Even a carried offset field over the garment: ``iterations`` steps of T <- (T + mean of the
-    one-ring neighbours' T) / 2, the neighbours along the garment's own edges. Constant fields are kept; a field that jumps between neighbours (offsets
-    read from two layers of D_T) is spread over a few rings. 0 iterations return T unchanged.
+    one-ring neighbours' T) / 2, the neighbours along the garment's own edges (an open boundary's
+    vertex keeps both boundary neighbours). Constant fields are kept; a field that jumps between
+    neighbours (offsets read from two layers of D_T) is spread over a few rings. 0 iterations return
+    T unchanged.
     """
     if iterations < 0:
         raise ValueError(f"smoothing iterations must be >= 0, got {iterations}")
     t = np.array(offsets, np.float64)
     if iterations == 0:
         return t
-    import igl
     import scipy.sparse
 
-    # libigl's symmetric vertex adjacency (trimesh's equal-weight Laplacian reads the faces' directed
-    # edges, so a vertex on an open boundary loses one of its two boundary neighbours).
-    adjacency = igl.adjacency_matrix(np.asarray(faces, np.int64)).astype(np.float64).tocsr()
+    from garverse.geometry.topology import vertex_adjacency
+
+    adjacency = vertex_adjacency(np.asarray(faces, np.int64), len(t))
     degree = np.asarray(adjacency.sum(axis=1)).ravel()
     mean_of_neighbours = scipy.sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency
     for _ in range(int(iterations)):
