@@ -74,7 +74,13 @@ def main() -> None:
     ap.add_argument("--no-grabcut", action="store_true", help="the parser only (faster)")
     ap.add_argument("--no-head-room", action="store_true",
                     help="frame the parser on the person's box only (no room made for a head cut off by the frame)")
+    ap.add_argument("--presence-power", type=float, default=None,
+                    help="override vision.parsed_masks.PRESENCE_POWER (parsers with the image-level head)")
     args = ap.parse_args()
+    if args.presence_power is not None:
+        import garverse.vision.parsed_masks as pm_module
+
+        pm_module.PRESENCE_POWER = args.presence_power
     from garverse.core.compute import configure_threads
 
     configure_threads()

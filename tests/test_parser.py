@@ -3,6 +3,7 @@ probabilities, the trainer's smoke preset, the shipped weights."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -338,3 +339,77 @@ def test_cut_and_hidden_head_augmentation():
     rows = np.nonzero(hidden.any(1))[0]
     assert b == box and rows.min() == 20 and rows.max() < 20 + 16 and (r[hidden] == 60).all()
     assert (np.nonzero(hidden.any(0))[0] == np.arange(40, 60)).all()  # as wide as the head
+
+
+def test_presence_targets_hand_computed():
+    """A class is present when it covers >= 1 % of the crop's person pixels (not background, not
+    ignored); background when any pixel is background."""
+    from garverse.train.parser import presence_targets
+
+    lab = torch.zeros(2, 10, 100, dtype=torch.long)
+    lab[0, :5] = C["top"]                      # 500 person pixels
+    lab[0, 5, :5] = C["pant"]                  # 5 of 505: 0.99 % -> absent
+    lab[0, 6, :6] = C["hair"]                  # 6 of 511: 1.17 % -> present
+    lab[0, 7] = IGNORE_LABEL                   # ignored: counts for nothing
+    lab[1] = C["dress"]                        # no background at all
+    t = presence_targets(lab)
+    assert t.shape == (2, len(PARSER_CLASSES))
+    want0 = {C["background"], C["top"], C["hair"]}
+    assert {i for i in range(len(PARSER_CLASSES)) if t[0, i] > 0.5} == want0
+    assert {i for i in range(len(PARSER_CLASSES)) if t[1, i] > 0.5} == {C["dress"]}
+
+
+def test_image_head_network_and_loss():
+    """With ``image_head`` the parser gives (B, C) presence logits beside the pixel logits (forward =
+    the pixel logits); the presence loss is part of the training loss and pushes the presence
+    logits towards the crop's classes."""
+    from garverse.train.parser import parser_loss, parser_outputs, presence_targets
+
+    cfg = dataclasses.replace(SMALL, image_head=True)
+    torch.manual_seed(0)
+    net = GarmentParser(cfg).eval()
+    x = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        logits, presence = net.logits_and_presence(x)
+        assert torch.allclose(net(x), logits)
+    assert logits.shape == (2, len(PARSER_CLASSES), 64, 64) and presence.shape == (2, len(PARSER_CLASSES))
+    assert GarmentParser(SMALL).logits_and_presence(x)[1] is None
+    # a few steps on one batch: the presence loss falls, and weighs in the total
+    target = torch.full((2, 64, 64), C["background"])
+    target[0, 10:40, 20:44] = C["coat"]
+    target[1, 30:60, 16:48] = C["pant"]
+    batch = {"image": x, "labels": target}
+    w = torch.ones(len(PARSER_CLASSES))
+    net.train()
+    with torch.no_grad():
+        assert float(parser_loss(net, batch, w, 0.5, 1.0)) > float(parser_loss(net, batch, w, 0.5, 0.0))
+    opt = torch.optim.Adam(net.parameters(), 1e-2)
+    want = presence_targets(target)
+    bce = []
+    for _ in range(30):
+        opt.zero_grad()
+        loss = parser_loss(net, batch, w, 0.5, 1.0)
+        loss.backward()
+        opt.step()
+        bce.append(float(torch.nn.functional.binary_cross_entropy_with_logits(parser_outputs(net, batch)[1], want)))
+    assert bce[-1] < 0.5 * bce[0]
+
+
+def test_presence_weighted_hand_computed():
+    """p'_c = p_c q_c^a / sum_k p_k q_k^a over the garment classes (q = 1 elsewhere): a pixel split
+    between top and coat goes to the class the whole crop is sure of; a = 0 changes nothing."""
+    from garverse.vision.parsed_masks import presence_weighted
+
+    prob = np.zeros((len(PARSER_CLASSES), 1, 2), np.float32)
+    prob[C["top"], 0, 0], prob[C["coat"], 0, 0], prob[C["skin"], 0, 0] = 0.4, 0.5, 0.1
+    prob[C["background"], 0, 1] = 1.0
+    q = np.full(len(PARSER_CLASSES), 0.5, np.float32)
+    q[C["top"]], q[C["coat"]] = 0.9, 0.1
+    out = presence_weighted(prob, q, 1.0)
+    z = 0.4 * 0.9 + 0.5 * 0.1 + 0.1
+    assert out[C["top"], 0, 0] == pytest.approx(0.36 / z)
+    assert out[C["coat"], 0, 0] == pytest.approx(0.05 / z)
+    assert out[C["skin"], 0, 0] == pytest.approx(0.1 / z)
+    assert out[:, 0, 1] == pytest.approx(prob[:, 0, 1])
+    assert out.sum(0) == pytest.approx(np.ones((1, 2)))
+    assert presence_weighted(prob, q, 0.0) == pytest.approx(prob)

@@ -45,6 +45,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--pose-features", action="store_true",
                    help="add the MediaPipe pose network's body-part maps to the parser's encoder "
                         "(garverse.vision.pose_features; ParserConfig.pose_features)")
+    g.add_argument("--image-head", action="store_true",
+                   help="add the image-level head: channel gating by the crop's global features and a "
+                        "class-presence loss (EncNet; ParserConfig.image_head)")
     g = _add_model(models, "normals", "the garment normal estimator: image crop -> front and back garment normal maps",
                    "the garment normal estimator on the train split of a synthesis's render views and validate it on "
                    "the test split", "normal_estimator.safetensors",
@@ -124,6 +127,8 @@ def _command(args: argparse.Namespace) -> str:
         words.append("--cut-head-augment")
     if getattr(args, "pose_features", False):
         words.append("--pose-features")
+    if getattr(args, "image_head", False):
+        words.append("--image-head")
     return shlex.join(words + (["--resume"] if args.resume else []))
 
 
@@ -178,6 +183,9 @@ def run_parser(args: argparse.Namespace) -> int:
             for k, v in presets.items()}
     if args.pose_features:
         presets = {k: dataclasses.replace(v, model=dataclasses.replace(v.model, pose_features=True))
+                   for k, v in presets.items()}
+    if args.image_head:
+        presets = {k: dataclasses.replace(v, model=dataclasses.replace(v.model, image_head=True))
                    for k, v in presets.items()}
     return _run(args, presets, train_parser, synthetic=args.synthetic, init=args.init)
 

@@ -145,13 +145,17 @@ class ParserTrainConfig:
     class_weight_power: float = 0.5
     """Exponent of the median-frequency class weights (0: unweighted)."""
     dice_weight: float = 0.5
+    presence_weight: float = 0.3
+    """Weight of the image-level presence loss (binary cross-entropy of
+    ``ParserConfig.image_head``'s logits against :func:`presence_targets`), EncNet's semantic
+    encoding loss (Zhang et al. CVPR 2018, who weigh it 0.2); unused without the head."""
     limit_train: int | None = None
     """Train on the first N training photos only (None: all)."""
     limit_val: int | None = None
 
     def __post_init__(self) -> None:
-        if self.class_weight_power < 0 or self.dice_weight < 0:
-            raise ValueError("class_weight_power and dice_weight must be >= 0")
+        if self.class_weight_power < 0 or self.dice_weight < 0 or self.presence_weight < 0:
+            raise ValueError("class_weight_power, dice_weight and presence_weight must be >= 0")
 
 
 #: The from-scratch run's loop (preset ``scratch``, the parser shipped in sessions 7-12): 6,000 steps
@@ -405,19 +409,51 @@ def class_weights(labels: Sequence[np.ndarray], power: float) -> torch.Tensor:
     return torch.tensor((np.median(freq) / freq) ** power, dtype=torch.float32)
 
 
+#: A class is present in a crop (:func:`presence_targets`) when it covers at least this fraction of
+#: the crop's labelled person pixels (every label but background and ignored): garment slivers
+#: below it (a top's collar under a coat) are no garment a reader would name.
+PRESENCE_MIN_FRACTION = 0.01
+
+
+def presence_targets(labels: torch.Tensor, num_classes: int = len(PARSER_CLASSES)) -> torch.Tensor:
+    """(B, C) float 0/1: which classes each (B, H, W) label crop holds (:data:`PRESENCE_MIN_FRACTION`
+    of its person pixels; background: any background pixel)."""
+    b = labels.shape[0]
+    flat = labels.reshape(b, -1).long()
+    counts = torch.zeros(b, num_classes + 1, dtype=torch.float32)
+    counts.scatter_add_(1, flat.clamp_max(num_classes), torch.ones_like(flat, dtype=torch.float32))
+    counts = counts[:, :num_classes]  # the last column gathered the ignored pixels
+    person = counts[:, 1:].sum(1, keepdim=True)
+    out = (counts >= PRESENCE_MIN_FRACTION * person.clamp_min(1.0)) & (counts > 0)
+    out[:, 0] = counts[:, 0] > 0
+    return out.float()
+
+
 def parser_logits(model: GarmentParser, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
     """The model's logits of a collated batch, with its pose maps (the ``pose_<key>`` entries of
     :class:`ParserDataset` samples) when it has them."""
+    return parser_outputs(model, batch)[0]
+
+
+def parser_outputs(model: GarmentParser, batch: Mapping[str, torch.Tensor]
+                   ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(pixel logits, presence logits or None) of a collated batch (:func:`parser_logits`)."""
     pose = {k[5:]: v for k, v in batch.items() if k.startswith("pose_")}
-    return model(batch["image"], pose) if pose else model(batch["image"])
+    if not hasattr(model, "logits_and_presence"):  # any module giving pixel logits (tests' stand-ins)
+        return (model(batch["image"], pose) if pose else model(batch["image"])), None
+    return model.logits_and_presence(batch["image"], pose if pose else None)
 
 
 def parser_loss(model: GarmentParser, batch: Mapping[str, torch.Tensor], weights: torch.Tensor,
-                dice_weight: float) -> torch.Tensor:
-    """Weighted cross-entropy + ``dice_weight`` x (1 - mean soft Dice of the batch's classes)."""
-    logits = parser_logits(model, batch)
+                dice_weight: float, presence_weight: float = 0.0) -> torch.Tensor:
+    """Weighted cross-entropy + ``dice_weight`` x (1 - mean soft Dice of the batch's classes)
+    [+ ``presence_weight`` x the presence head's binary cross-entropy, with ``image_head``]."""
+    logits, presence = parser_outputs(model, batch)
     target = batch["labels"]
     ce = F.cross_entropy(logits, target, weight=weights.to(logits), ignore_index=IGNORE_LABEL)
+    if presence is not None and presence_weight > 0:
+        ce = ce + presence_weight * F.binary_cross_entropy_with_logits(
+            presence, presence_targets(target, logits.shape[1]).to(presence))
     if dice_weight == 0:
         return ce
     valid = (target != IGNORE_LABEL).unsqueeze(1)
@@ -457,12 +493,21 @@ def parser_metrics(model: GarmentParser, dataset: ParserDataset, batch_size: int
     from torch.utils.data import default_collate
 
     conf = np.zeros((len(PARSER_CLASSES),) * 2, np.int64)
+    g = [PARSER_CLASSES.index(c) for c in GARMENT_CLASSES]
+    right = total = 0
     for start in range(0, len(dataset), batch_size):
         batch = default_collate([dataset[i] for i in range(start, min(start + batch_size, len(dataset)))])
-        pred = parser_logits(model, batch).argmax(1).numpy()
+        logits, presence = parser_outputs(model, batch)
+        pred = logits.argmax(1).numpy()
         for p, lab in zip(pred, batch["labels"].numpy()):
             conf += confusion(p, lab)
-    return iou_from_confusion(conf)
+        if presence is not None:
+            hit = (presence[:, g] > 0) == (presence_targets(batch["labels"], logits.shape[1])[:, g] > 0.5)
+            right, total = right + int(hit.sum()), total + hit.numel()
+    out = iou_from_confusion(conf)
+    if total:
+        out["presence_accuracy"] = right / total
+    return out
 
 
 def train_parser(data_dir: str | os.PathLike, out_dir: str | os.PathLike, config: ParserTrainConfig,
@@ -504,7 +549,8 @@ def train_parser(data_dir: str | os.PathLike, out_dir: str | os.PathLike, config
                 "parser_config": dataclass_to_dict(config)}
     extra = {"inputs": {"data": str(data_dir), "synthetic": None if synthetic is None else str(synthetic)},
              "parser_config": dataclass_to_dict(config), "data_counts": counts}
-    loss_fn = functools.partial(parser_loss, weights=weights, dice_weight=config.dice_weight)
+    loss_fn = functools.partial(parser_loss, weights=weights, dice_weight=config.dice_weight,
+                                presence_weight=config.presence_weight)
     metrics_fn = functools.partial(parser_metrics, batch_size=config.train.batch_size)
     return train(model, train_set, val_set, loss_fn, config.train, out_dir, config.model, metrics_fn=metrics_fn,
                  metadata=metadata, manifest_extra=extra, name=CHECKPOINT_NAME,

@@ -13,7 +13,9 @@ the default of ``garverse body`` (``BodyStageConfig.garment_masks = "parser"``; 
    that overlap the person's MediaPipe mask (another person touching the crop is dropped).
 4. **Garments = the category classifier**: each garment class with at least
    :data:`PRESENCE_MIN_FRACTION` of the person's pixels is a garment of that category, its
-   confidence the mean probability of its class over its pixels (at least :data:`MIN_CONFIDENCE`). Two confusions the parser makes
+   confidence the mean probability of its class over its pixels (at least :data:`MIN_CONFIDENCE`).
+   A parser with the image-level head (``ParserConfig.image_head``) has its pixel probabilities
+   reweighed first by the crop's class-presence probabilities (:func:`presence_weighted`). Two confusions the parser makes
    on one garment are merged: the smaller of skirt / pant when under :data:`MERGE_BELOW` of the
    larger (a skirt's shadowed folds read as trousers and back), and a "skirt" under a dress (a
    dress's lower half) when smaller than the dress.
@@ -31,14 +33,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from garverse.core.categories import Category, category_spec
-from garverse.vision.parser import CLASS_COLOURS, GARMENT_CLASSES, PARSER_CLASSES, LoadedParser, parse_frame, person_frame, \
-    probabilities_to_image
+from garverse.vision.parser import CLASS_COLOURS, GARMENT_CLASSES, PARSER_CLASSES, LoadedParser, \
+    parse_frame_and_presence, person_frame, probabilities_to_image
 
 #: A garment class covering less of the person's pixels than this is not a garment (stray pixels).
 PRESENCE_MIN_FRACTION = 0.02
 #: A garment whose class's mean probability over its pixels is below this is not a garment (on 80
 #: CCP *train* photos, 0.5 dropped 7 of 35 garments the labels lack and 2 of 168 they have).
 MIN_CONFIDENCE = 0.5
+#: Exponent on the image-level head's presence probability q_c (``ParserConfig.image_head``) that
+#: reweighs each garment class's pixel probabilities, p'_c = p_c q_c^a / sum_k p_k q_k^a (q = 1 for
+#: the other classes; 0: the pixels alone decide).
+PRESENCE_POWER = 1.0
 #: Of two lower garments (skirt / pant) the smaller is merged into the larger below this area ratio.
 MERGE_BELOW = 0.35
 #: Guided filter radius (fraction of the person's box height) and regulariser (guide in 0..1).
@@ -162,7 +168,9 @@ def parse_person(parser: LoadedParser, rgb: np.ndarray, person_mask: np.ndarray,
     h, w = person_mask.shape
     cfg = parser.config
     frame = person_frame(box, cfg.input_height / cfg.input_width)
-    crop_prob = parse_frame(parser, rgb, frame)
+    crop_prob, presence = parse_frame_and_presence(parser, rgb, frame)
+    if presence is not None and PRESENCE_POWER:
+        crop_prob = presence_weighted(crop_prob, presence, PRESENCE_POWER)
     # only the frame's window of the photo can hold the person: map back, filter and read there
     x0, y0 = max(0, int(np.floor(frame[0]))), max(0, int(np.floor(frame[1])))
     x1, y1 = min(w, int(np.ceil(frame[2]))), min(h, int(np.ceil(frame[3])))
@@ -173,18 +181,32 @@ def parse_person(parser: LoadedParser, rgb: np.ndarray, person_mask: np.ndarray,
     full = np.zeros((len(PARSER_CLASSES), h, w), np.float32)
     full[0] = 1.0
     full[:, y0:y1, x0:x1] = prob
-    return read_garments(full, person_mask, torso_mask_body, lower_body_mask, waist_row)
+    return read_garments(full, person_mask, torso_mask_body, lower_body_mask, waist_row, presence)
+
+
+def presence_weighted(prob: np.ndarray, presence: np.ndarray, power: float) -> np.ndarray:
+    """(C, h, w) class probabilities reweighed by the image-level presence probabilities (C,):
+    garment class c's by ``presence[c] ** power``, the others unchanged, renormalised per pixel
+    (:data:`PRESENCE_POWER`)."""
+    q = np.ones(len(prob), np.float32)
+    for c in GARMENT_CLASSES:
+        i = PARSER_CLASSES.index(c)
+        q[i] = max(float(presence[i]), 1e-6) ** power
+    out = prob * q[:, None, None]
+    return out / np.maximum(out.sum(0, keepdims=True), 1e-12)
 
 
 def read_garments(prob: np.ndarray, person_mask: np.ndarray, torso_mask_body: np.ndarray | None = None,
-                  lower_body_mask: np.ndarray | None = None, waist_row: int | None = None) -> ParsedPerson:
+                  lower_body_mask: np.ndarray | None = None, waist_row: int | None = None,
+                  presence: np.ndarray | None = None) -> ParsedPerson:
     """Steps 3-5 of the module docstring on (C, H, W) class probabilities in photo pixels.
 
     Which garments there are is decided on the argmax labels (presence and confidence); the pixels
     of a garment class that fails are then re-read without it (the argmax over the remaining
     classes: a hoodie's cuffs read as "coat" at low confidence become the top's). Confidence and
     presence are those of the first reading, so re-read pixels (of low probability for their
-    second choice) do not drag a kept garment's confidence down."""
+    second choice) do not drag a kept garment's confidence down. ``presence``: the image-level
+    head's (C,) probabilities, kept in each garment's evidence."""
     labels = prob.argmax(0).astype(np.uint8)
     person = _components_overlapping(labels != 0, person_mask.astype(bool), PERSON_OVERLAP_MIN)
     if PERSON_MASK_MARGIN is not None and person_mask.any():
@@ -233,8 +255,11 @@ def read_garments(prob: np.ndarray, person_mask: np.ndarray, torso_mask_body: np
         if c in dropped or c not in stats or not masks[c].any():
             continue
         m = masks[c]
+        evidence = {"area_fraction": round(float(m.sum()) / n_person, 4), "merged": merged[c]}
+        if presence is not None:
+            evidence["presence"] = round(float(presence[idx[c]]), 4)
         garments.append(ParsedGarment(c, stats[c][1], m, amodal_mask(c, m, torso_mask_body, lower_body_mask, waist_row),
-                                      {"area_fraction": round(float(m.sum()) / n_person, 4), "merged": merged[c]}))
+                                      evidence))
     return ParsedPerson(labels, person, tuple(garments))
 
 

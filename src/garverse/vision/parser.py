@@ -72,6 +72,11 @@ class ParserConfig:
     pose_features: bool = False
     """Add the pose network's body-part maps (``vision.pose_features``) to the encoder's stages at
     strides 4, 8 and 16 (each through a learned 1x1 convolution). Needs a portrait input."""
+    image_head: bool = False
+    """An image-level head on the stride-32 context features (EncNet's context encoding, Zhang et
+    al. CVPR 2018): their global average gates the features' channels (squeeze-and-excitation, the
+    whole crop's evidence reaching every pixel) and predicts which classes the crop holds (one
+    logit per class, trained with :attr:`garverse.train.parser.ParserTrainConfig.presence_weight`)."""
 
     def __post_init__(self) -> None:
         if len(self.widths) != len(self.blocks) + 1:
@@ -136,8 +141,9 @@ class MobileUNet(nn.Module):
                                    for _ in w[1:-1]])
         self.head = nn.Conv2d(d, out_channels, 1)
 
-    def forward(self, x: torch.Tensor, extra: Sequence[torch.Tensor | None] | None = None) -> torch.Tensor:
-        """``extra[i]``, when given, is added to the output of encoder stage i (stride 2^(i + 2))."""
+    def encode(self, x: torch.Tensor, extra: Sequence[torch.Tensor | None] | None = None) -> list[torch.Tensor]:
+        """The encoder's features at strides 4, 8, 16 and 32 (the last after the context block);
+        ``extra[i]``, when given, is added to the output of encoder stage i (stride 2^(i + 2))."""
         if self.coord_channels:
             b, _, h, w_ = x.shape
             ys = torch.linspace(-1, 1, h, dtype=x.dtype, device=x.device).view(1, 1, h, 1).expand(b, 1, h, w_)
@@ -151,11 +157,19 @@ class MobileUNet(nn.Module):
                 y = y + extra[i]
             feats.append(y)
         feats[-1] = self.context(feats[-1])
+        return feats
+
+    def decode(self, feats: Sequence[torch.Tensor], size: tuple[int, int]) -> torch.Tensor:
+        """Logits at ``size`` (H, W) from :meth:`encode`'s features."""
         y = self.lateral[-1](feats[-1])
         for i in range(len(feats) - 2, -1, -1):
             y = F.interpolate(y, size=feats[i].shape[-2:], mode="bilinear", align_corners=False)
             y = self.fuse[i](y + self.lateral[i](feats[i]))
-        return F.interpolate(self.head(y), size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return F.interpolate(self.head(y), size=size, mode="bilinear", align_corners=False)
+
+    def forward(self, x: torch.Tensor, extra: Sequence[torch.Tensor | None] | None = None) -> torch.Tensor:
+        """``extra[i]``, when given, is added to the output of encoder stage i (stride 2^(i + 2))."""
+        return self.decode(self.encode(x, extra), x.shape[-2:])
 
 
 def _stage_of_stride(stride: int) -> int:
@@ -170,6 +184,9 @@ class GarmentParser(MobileUNet):
     the square crop whose central columns the input is (``vision.pose_features``), a dict of
     (B, C, n, n) tensors; each is resampled to the square at its stride, its central columns kept
     (those of the input), projected to the stage's width and added to the stage's output.
+
+    With ``config.image_head``, :meth:`logits_and_presence` also gives (B, num_classes) logits of
+    which classes the crop holds (``ParserConfig.image_head``); ``forward`` gives the pixel logits.
     """
 
     def __init__(self, config: ParserConfig = ParserConfig()):
@@ -182,20 +199,37 @@ class GarmentParser(MobileUNet):
             self.pose_proj = nn.ModuleDict({
                 k: _conv_bn(POSE_MAPS[k][0], config.widths[_stage_of_stride(stride) + 1], 1, act=False)
                 for k, stride in POSE_MAP_STRIDE.items()})
+        if config.image_head:
+            c = config.widths[-1]
+            self.excite = nn.Linear(c, c)
+            self.presence = nn.Linear(c, config.num_classes)
+
+    def logits_and_presence(self, x: torch.Tensor, pose: dict[str, torch.Tensor] | None = None
+                            ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(B, C, H, W) pixel logits and (B, C) class-presence logits (None without
+        ``config.image_head``)."""
+        extra: list[torch.Tensor | None] | None = None
+        if self.config.pose_features:
+            if pose is None:
+                raise ValueError("this parser was trained with pose features: pass pose=pose maps")
+            from garverse.vision.pose_features import POSE_MAP_STRIDE, central_columns
+
+            h, w = x.shape[-2:]
+            extra = [None] * len(self.stages)
+            for k, stride in POSE_MAP_STRIDE.items():
+                m = F.interpolate(pose[k].to(x), size=(h // stride, h // stride), mode="bilinear",
+                                  align_corners=False)
+                extra[_stage_of_stride(stride)] = self.pose_proj[k](m[..., central_columns(h, w, stride)])
+        feats = self.encode(x, extra)
+        presence = None
+        if self.config.image_head:
+            g = feats[-1].mean((2, 3))
+            feats[-1] = feats[-1] * torch.sigmoid(self.excite(g))[:, :, None, None]
+            presence = self.presence(g)
+        return self.decode(feats, x.shape[-2:]), presence
 
     def forward(self, x: torch.Tensor, pose: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
-        if not self.config.pose_features:
-            return super().forward(x)
-        if pose is None:
-            raise ValueError("this parser was trained with pose features: pass pose=pose maps")
-        from garverse.vision.pose_features import POSE_MAP_STRIDE, central_columns
-
-        h, w = x.shape[-2:]
-        extra: list[torch.Tensor | None] = [None] * len(self.stages)
-        for k, stride in POSE_MAP_STRIDE.items():
-            m = F.interpolate(pose[k].to(x), size=(h // stride, h // stride), mode="bilinear", align_corners=False)
-            extra[_stage_of_stride(stride)] = self.pose_proj[k](m[..., central_columns(h, w, stride)])
-        return super().forward(x, extra)
+        return self.logits_and_presence(x, pose)[0]
 
 
 def normalise_rgb(rgb: np.ndarray) -> torch.Tensor:
@@ -275,6 +309,13 @@ def parse_frame(parser: LoadedParser, rgb: np.ndarray, frame: Sequence[float], m
     """(C, h, w) float32 class probabilities of the crop ``frame`` (x0, y0, x1, y1) of ``rgb`` at the
     network's input size; ``mirror_average`` also parses the mirrored crop and averages (classes
     have no sides; test-time flip)."""
+    return parse_frame_and_presence(parser, rgb, frame, mirror_average)[0]
+
+
+def parse_frame_and_presence(parser: LoadedParser, rgb: np.ndarray, frame: Sequence[float],
+                             mirror_average: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`parse_frame`'s probabilities and the image-level head's (C,) float32 class-presence
+    probabilities (``ParserConfig.image_head``; mirror-averaged too), or None without the head."""
     import cv2
 
     cfg = parser.config
@@ -298,12 +339,14 @@ def parse_frame(parser: LoadedParser, rgb: np.ndarray, frame: Sequence[float], m
     if mirror_average:
         x = torch.cat([x, x.flip(-1)])
     with torch.no_grad():
-        p = parser.model(x.to(next(parser.model.parameters()).device), pose).softmax(1).cpu()
+        logits, presence = parser.model.logits_and_presence(x.to(next(parser.model.parameters()).device), pose)
+        p = logits.softmax(1).cpu()
+    q = None if presence is None else torch.sigmoid(presence).cpu().mean(0).numpy().astype(np.float32)
     if mirror_average:
         p = 0.5 * (p[0] + p[1].flip(-1))
     else:
         p = p[0]
-    return p.numpy().astype(np.float32)
+    return p.numpy().astype(np.float32), q
 
 
 def probabilities_to_image(prob: np.ndarray, frame: Sequence[float], size: tuple[int, int]) -> np.ndarray:
