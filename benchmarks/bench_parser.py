@@ -94,7 +94,7 @@ def main() -> None:
     from garverse.vision.detect import NoPersonError, find_people
     from garverse.vision.masks import garment_masks
     from garverse.vision.parsed_masks import PRESENCE_MIN_FRACTION, labels_colour_image, parse_person
-    from garverse.vision.parser import CLASS_COLOURS, PARSER_CLASSES, load_parser
+    from garverse.vision.parser import CLASS_COLOURS, PARSER_CLASSES, ensemble_parsers, load_parser
 
     from garverse.train.parser import ccp_class_lut, read_ccp
     from garverse.vision.parser import IGNORE_LABEL
@@ -142,12 +142,16 @@ def main() -> None:
             # as garverse body: the shipped parser, or the cut-head one where the frame cut the head off
             cut_head = head_cut_off(pm, obs.landmarks_uv, obs.visibility)
             cut_head_photos += int(cut_head and args.parser is None)
-            parser = load_parser(choose_parser(args.parser, cut_head))
+            if args.parser is not None and "," in args.parser:  # an ensemble of checkpoints
+                parser = ensemble_parsers([load_parser(x) for x in args.parser.split(",")])
+            else:
+                parser = load_parser(choose_parser(args.parser, cut_head))
             parsed = parse_person(parser, rgb, pm, box)
             times.append(time.perf_counter() - t)
             pred["parser"] = {g.category: g.visible for g in parsed.garments}
             garment_rows += [{"photo": pid, "category": g.category, "confidence": round(g.confidence, 3),
-                              "area_fraction": g.evidence["area_fraction"], "labelled": g.category in gt_present}
+                              "area_fraction": g.evidence["area_fraction"], "presence": g.evidence.get("presence"),
+                              "labelled": g.category in gt_present}
                              for g in parsed.garments]
             if not args.no_grabcut:
                 gm = garment_masks(rgb, pm, uv, vis)

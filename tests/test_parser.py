@@ -413,3 +413,53 @@ def test_presence_weighted_hand_computed():
     assert out[:, 0, 1] == pytest.approx(prob[:, 0, 1])
     assert out.sum(0) == pytest.approx(np.ones((1, 2)))
     assert presence_weighted(prob, q, 0.0) == pytest.approx(prob)
+
+
+def test_parser_ensemble_averages_probabilities():
+    """``ensemble_parsers`` reads the mean of its members' class probabilities (and of the presence
+    logits of those with the image-level head); one parser is itself; input sizes must agree."""
+    from garverse.vision.parser import LoadedParser, ensemble_parsers, parse_frame_and_presence
+
+    torch.manual_seed(0)
+    a = LoadedParser(GarmentParser(SMALL).eval(), SMALL)
+    head = dataclasses.replace(SMALL, image_head=True)
+    b = LoadedParser(GarmentParser(head).eval(), head)
+    rgb = np.random.default_rng(0).integers(0, 255, (50, 40, 3), dtype=np.uint8)
+    frame = (0.0, 0.0, 40.0, 50.0)
+    pa, qa = parse_frame_and_presence(a, rgb, frame)
+    pb, qb = parse_frame_and_presence(b, rgb, frame)
+    assert qa is None and qb.shape == (len(PARSER_CLASSES),)
+    ens = ensemble_parsers([a, b])
+    assert ens.config.image_head
+    pe, qe = parse_frame_and_presence(ens, rgb, frame)
+    assert pe == pytest.approx(0.5 * (pa + pb), abs=1e-5)
+    assert qe == pytest.approx(qb, abs=1e-5)  # only b has the head
+    assert ensemble_parsers([a]) is a
+    other = dataclasses.replace(SMALL, input_height=96)
+    with pytest.raises(ValueError, match="input size"):
+        ensemble_parsers([a, LoadedParser(GarmentParser(other).eval(), other)])
+
+
+def test_train_parser_input_size_flag(tmp_path):
+    """``--input-size HxW`` sets the network's input; a size that is not HxW or not multiples of 32
+    exits 2 with a message, writing nothing."""
+    from garverse.vision.parser import load_parser
+
+    data = ccp_copy(tmp_path / "ccp", n_train=6, n_val=3)
+    base = [sys.executable, "-m", "garverse", "train", "parser", "--data", str(data), "--preset", "smoke",
+            "--no-progress"]
+    for bad, words in (("abc", "give HxW"), ("100x64", "multiples of 32")):
+        r = subprocess.run(base + ["--out", str(tmp_path / "bad"), "--input-size", bad], capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == 2 and words in r.stderr
+        assert not (tmp_path / "bad").exists()
+    r = subprocess.run(base + ["--out", str(tmp_path / "run"), "--input-size", "96x64", "--image-head"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    from garverse.io.checkpoint import load_module
+    from garverse.vision.parser import ParserConfig as PC
+
+    cfg = load_parser(tmp_path / "run" / "garment_parser.safetensors").config
+    assert (cfg.input_height, cfg.input_width, cfg.image_head) == (96, 64, True)
+    meta = load_module(tmp_path / "run" / "garment_parser.safetensors", PC, GarmentParser)[2]
+    assert "--input-size 96x64" in json.dumps(meta) and "--image-head" in json.dumps(meta)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import sys
 
 #: Presets of ``garverse train coarse`` (the keys of ``garverse.train.coarse.COARSE_PRESETS``,
 #: spelled here so that building the parser does not import torch).
@@ -45,6 +46,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--pose-features", action="store_true",
                    help="add the MediaPipe pose network's body-part maps to the parser's encoder "
                         "(garverse.vision.pose_features; ParserConfig.pose_features)")
+    g.add_argument("--input-size", default=None, metavar="HxW",
+                   help="the network's input size, e.g. 384x256 (multiples of 32; overrides the preset's)")
     g.add_argument("--image-head", action="store_true",
                    help="add the image-level head: channel gating by the crop's global features and a "
                         "class-presence loss (EncNet; ParserConfig.image_head)")
@@ -129,6 +132,8 @@ def _command(args: argparse.Namespace) -> str:
         words.append("--pose-features")
     if getattr(args, "image_head", False):
         words.append("--image-head")
+    if getattr(args, "input_size", None):
+        words += ["--input-size", args.input_size]
     return shlex.join(words + (["--resume"] if args.resume else []))
 
 
@@ -187,6 +192,15 @@ def run_parser(args: argparse.Namespace) -> int:
     if args.image_head:
         presets = {k: dataclasses.replace(v, model=dataclasses.replace(v.model, image_head=True))
                    for k, v in presets.items()}
+    if args.input_size:
+        try:
+            h, w = (int(t) for t in args.input_size.lower().split("x"))
+            presets = {k: dataclasses.replace(v, model=dataclasses.replace(v.model, input_height=h, input_width=w))
+                       for k, v in presets.items()}
+        except ValueError as exc:
+            print(f"garverse train parser: --input-size {args.input_size}: {exc}" if "multiple" in str(exc) else
+                  f"garverse train parser: --input-size {args.input_size}: give HxW, e.g. 384x256", file=sys.stderr)
+            return 2
     return _run(args, presets, train_parser, synthetic=args.synthetic, init=args.init)
 
 

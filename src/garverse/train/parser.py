@@ -554,4 +554,5 @@ def train_parser(data_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     metrics_fn = functools.partial(parser_metrics, batch_size=config.train.batch_size)
     return train(model, train_set, val_set, loss_fn, config.train, out_dir, config.model, metrics_fn=metrics_fn,
                  metadata=metadata, manifest_extra=extra, name=CHECKPOINT_NAME,
-                 loss_label="weighted cross-entropy + Dice", resume=resume)
+                 loss_label="weighted cross-entropy + Dice" + (" + presence" if config.model.image_head else ""),
+                 resume=resume)

@@ -21,6 +21,7 @@ heightened to the network's aspect ratio).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from typing import Sequence
@@ -283,8 +284,45 @@ def shipped_parser_path(cut_head: bool = False):
 class LoadedParser:
     """A parser network (eval mode) and its config."""
 
-    model: GarmentParser
+    model: nn.Module
+    """A :class:`GarmentParser` or a :class:`ParserEnsemble` (``logits_and_presence``)."""
     config: ParserConfig
+
+
+class ParserEnsemble(nn.Module):
+    """Parsers of one input framing read together: ``logits_and_presence`` gives the log of their
+    mean class probabilities (so a softmax of it is the mean) and the mean of the presence logits
+    of those that have the image-level head (None when none has)."""
+
+    def __init__(self, models: Sequence[GarmentParser]):
+        super().__init__()
+        self.members = nn.ModuleList(models)
+
+    def logits_and_presence(self, x: torch.Tensor, pose: dict[str, torch.Tensor] | None = None
+                            ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        outs = [m.logits_and_presence(x, pose if m.config.pose_features else None) for m in self.members]
+        prob = torch.stack([o[0].softmax(1) for o in outs]).mean(0)
+        pres = [o[1] for o in outs if o[1] is not None]
+        return prob.clamp_min(1e-12).log(), (torch.stack(pres).mean(0) if pres else None)
+
+    def forward(self, x: torch.Tensor, pose: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        return self.logits_and_presence(x, pose)[0]
+
+
+def ensemble_parsers(parsers: Sequence[LoadedParser]) -> LoadedParser:
+    """One :class:`LoadedParser` that averages ``parsers``' probabilities (they must frame the crop
+    alike: the same input size; the pose maps are computed once when any of them takes them)."""
+    parsers = list(parsers)
+    if len(parsers) == 1:
+        return parsers[0]
+    first = parsers[0].config
+    for p in parsers[1:]:
+        if (p.config.input_height, p.config.input_width) != (first.input_height, first.input_width):
+            raise ValueError("an ensemble's parsers must share the input size")
+    pose = any(p.config.pose_features for p in parsers)
+    config = dataclasses.replace(next(p.config for p in parsers if p.config.pose_features == pose),
+                                 image_head=any(p.config.image_head for p in parsers))
+    return LoadedParser(ParserEnsemble([p.model for p in parsers]).eval(), config)
 
 
 def load_parser(path=None, device: str = "cpu") -> LoadedParser:
