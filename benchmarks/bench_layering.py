@@ -1,0 +1,92 @@
+"""How far an outfit's garments pass through each other, in ``garverse reconstruct`` outputs.
+
+An outfit is worn in the layer order (``vision.parsed_masks.LAYER_ORDER``: pant, skirt, dress, top,
+coat; ``garment.posing.wear_in_order``). For every person directory of the given outputs and every
+pair (inner, outer) of its garments, this counts the inner garment's edges that cross the outer
+garment's surface: each crossing edge is a piece of an intersection curve, where the inner garment
+shows through the outer one (a top's pink patches through a coat in ``views.png``). Printed per
+pair, for the coarse (``<category>_coarse.ply``, when the fine level ran) and the final garments:
+crossing edges, their share of the inner garment's edges, and the inner garment's edges in all.
+
+Ray casting is open3d's ``RaycastingScene`` (Embree): each edge a -> b is a ray from a with
+direction b - a, crossing when the first hit lies at t <= 1 (t > 1e-9, so an edge touching the
+outer surface at a is not counted twice). Well-layered garments read 0; two surfaces that cross
+along a curve read about its length over the edge length.
+
+    .venv/bin/python benchmarks/bench_layering.py OUT_DIR [OUT_DIR ...]
+
+OUT_DIR: a ``garverse reconstruct --out`` directory (its ``<photo>/person_NN/`` folders are found).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def crossing_edges(inner_vertices: np.ndarray, inner_faces: np.ndarray, outer_vertices: np.ndarray,
+                   outer_faces: np.ndarray) -> tuple[int, int]:
+    """(edges of the inner mesh that cross the outer mesh's surface, edges of the inner mesh)."""
+    import open3d as o3d
+
+    from garverse.geometry.topology import unique_edges
+
+    e = unique_edges(np.asarray(inner_faces))
+    a = np.asarray(inner_vertices, np.float32)[e[:, 0]]
+    b = np.asarray(inner_vertices, np.float32)[e[:, 1]]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(outer_vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(outer_faces, np.uint32)))
+    rays = o3d.core.Tensor(np.concatenate([a, b - a], 1).astype(np.float32))
+    t = scene.cast_rays(rays)["t_hit"].numpy()
+    return int(((t <= 1.0) & (t > 1e-9)).sum()), len(e)
+
+
+def person_dirs(roots: list[str]) -> list[Path]:
+    out = []
+    for r in roots:
+        out += sorted(p.parent for p in Path(r).rglob("report.json") if p.parent.name.startswith("person_"))
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("outputs", nargs="+", help="garverse reconstruct --out directories")
+    args = ap.parse_args()
+    import trimesh
+
+    from garverse.vision.parsed_masks import LAYER_ORDER
+
+    dirs = person_dirs(args.outputs)
+    if not dirs:
+        print(f"bench_layering: no person_NN/report.json under {args.outputs}", file=sys.stderr)
+        return 2
+    rows = []
+    for d in dirs:
+        cats = [c for c in LAYER_ORDER if (d / f"{c}.ply").exists()]
+        for i, inner in enumerate(cats):
+            for outer in cats[i + 1:]:
+                row = {"person": str(d), "inner": inner, "outer": outer}
+                for level, suffix in (("coarse", "_coarse"), ("final", "")):
+                    fi, fo = d / f"{inner}{suffix}.ply", d / f"{outer}{suffix}.ply"
+                    if not (fi.exists() and fo.exists()):
+                        continue
+                    mi, mo = trimesh.load(fi, process=False), trimesh.load(fo, process=False)
+                    n, total = crossing_edges(mi.vertices, mi.faces, mo.vertices, mo.faces)
+                    row[level] = {"crossing_edges": n, "share": round(n / max(total, 1), 4), "edges": total}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    print("| person | inner -> outer | coarse: crossing edges (share) | final: crossing edges (share) |")
+    print("|---|---|---|---|")
+    for r in rows:
+        cells = [f"{r[k]['crossing_edges']} ({r[k]['share']:.3f})" if k in r else "-" for k in ("coarse", "final")]
+        print(f"| {Path(r['person']).parent.name}/{Path(r['person']).name} | {r['inner']} -> {r['outer']} | "
+              f"{cells[0]} | {cells[1]} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
