@@ -15,7 +15,9 @@ along a curve read about its length over the edge length.
 
     .venv/bin/python benchmarks/bench_layering.py OUT_DIR [OUT_DIR ...]
 
-OUT_DIR: a ``garverse reconstruct --out`` directory (its ``<photo>/person_NN/`` folders are found).
+OUT_DIR: a ``garverse reconstruct --out`` directory (its ``<photo>/person_NN/`` folders are found),
+or any folder holding reconstruction folders (``report.json`` and ``manifest.json``; e.g.
+``bench_ccp.py --out``).
 """
 from __future__ import annotations
 
@@ -48,7 +50,7 @@ def crossing_edges(inner_vertices: np.ndarray, inner_faces: np.ndarray, outer_ve
 def person_dirs(roots: list[str]) -> list[Path]:
     out = []
     for r in roots:
-        out += sorted(p.parent for p in Path(r).rglob("report.json") if p.parent.name.startswith("person_"))
+        out += sorted(p.parent for p in Path(r).rglob("report.json") if (p.parent / "manifest.json").exists())
     return out
 
 
@@ -62,7 +64,8 @@ def main() -> int:
 
     dirs = person_dirs(args.outputs)
     if not dirs:
-        print(f"bench_layering: no person_NN/report.json under {args.outputs}", file=sys.stderr)
+        print(f"bench_layering: no reconstruction (report.json + manifest.json) under {args.outputs}",
+              file=sys.stderr)
         return 2
     rows = []
     for d in dirs:
@@ -81,6 +84,14 @@ def main() -> int:
                 print(json.dumps(row), flush=True)
     print("| person | inner -> outer | coarse: crossing edges (share) | final: crossing edges (share) |")
     print("|---|---|---|---|")
+    for level in ("coarse", "final"):
+        pairs: dict[str, list[float]] = {}
+        for r in rows:
+            if level in r:
+                pairs.setdefault(f"{r['inner']} -> {r['outer']}", []).append(r[level]["share"])
+        for k, v in pairs.items():
+            print(f"{level} {k}: {len(v)} outfits, crossing share median {np.median(v):.4f}, max {max(v):.4f}, "
+                  f"with any crossing {sum(x > 0 for x in v)}")
     for r in rows:
         cells = [f"{r[k]['crossing_edges']} ({r[k]['share']:.3f})" if k in r else "-" for k in ("coarse", "final")]
         print(f"| {Path(r['person']).parent.name}/{Path(r['person']).name} | {r['inner']} -> {r['outer']} | "
