@@ -391,7 +391,8 @@ def test_image_head_network_and_loss():
         loss = parser_loss(net, batch, w, 0.5, 1.0)
         loss.backward()
         opt.step()
-        bce.append(float(torch.nn.functional.binary_cross_entropy_with_logits(parser_outputs(net, batch)[1], want)))
+        with torch.no_grad():
+            bce.append(float(torch.nn.functional.binary_cross_entropy_with_logits(parser_outputs(net, batch)[1], want)))
     assert bce[-1] < 0.5 * bce[0]
 
 

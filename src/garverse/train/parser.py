@@ -164,19 +164,22 @@ class ParserTrainConfig:
 PARSER_SHIP_LOOP = dataclasses.replace(BASE, steps=6000, batch_size=8, learning_rate=2e-3, weight_decay=1e-5,
                                        log_every=50, val_every=1000, checkpoint_every=500,
                                        schedule=LrSchedule("cosine", warmup_steps=300, final_factor=0.02))
-#: The shipped parser's loop (preset ``ship``, with the pose network's maps): 3,000 steps, ~1.3 s a
-#: step (the pose network runs on every crop), so ~1.1 h; docs/parser.md, session 13.
+#: The shipped parser's loop (preset ``ship``, with the pose network's maps): 3,000 steps, ~1.2 s a
+#: step at 384 x 256 (the pose network runs on every crop), so ~1 h; docs/parser.md, sessions 13, 20.
 PARSER_POSE_LOOP = dataclasses.replace(PARSER_SHIP_LOOP, steps=3000)
 _SHIP_NET = ParserConfig(widths=(16, 24, 48, 96, 160), decoder_width=64)
 #: Presets: ``smoke`` (a few steps of a tiny network on a few photos: tests), ``ship`` (the shipped
-#: parser: the network with the pose network's body-part maps, ``vision.pose_features``) and
-#: ``scratch`` (the same network without them, from the photos alone: the parser of sessions 7-12,
-#: which the shipped cut-head parser was fine-tuned from).
+#: parser since session 20: the network at 384 x 256 with the pose network's body-part maps,
+#: ``vision.pose_features``, and the image-level head, ``ParserConfig.image_head``) and ``scratch``
+#: (the network at 320 x 224 without either, from the photos alone: the parser of sessions 7-12,
+#: which the shipped cut-head parser was fine-tuned from). The parser of sessions 13-19 was ``ship``
+#: at 320 x 224 without the head (docs/parser.md).
 PARSER_PRESETS: dict[str, ParserTrainConfig] = {
     "smoke": ParserTrainConfig(train=SMOKE, model=ParserConfig(64, 64, widths=(8, 8, 8, 8, 8), blocks=(1, 1, 1, 1),
                                                                expansion=2, decoder_width=8),
                                limit_train=6, limit_val=3),
-    "ship": ParserTrainConfig(train=PARSER_POSE_LOOP, model=dataclasses.replace(_SHIP_NET, pose_features=True)),
+    "ship": ParserTrainConfig(train=PARSER_POSE_LOOP, model=dataclasses.replace(
+        _SHIP_NET, input_height=384, input_width=256, pose_features=True, image_head=True)),
     "scratch": ParserTrainConfig(model=_SHIP_NET),
 }
 

@@ -43,8 +43,9 @@ PRESENCE_MIN_FRACTION = 0.02
 MIN_CONFIDENCE = 0.5
 #: Exponent on the image-level head's presence probability q_c (``ParserConfig.image_head``) that
 #: reweighs each garment class's pixel probabilities, p'_c = p_c q_c^a / sum_k p_k q_k^a (q = 1 for
-#: the other classes; 0: the pixels alone decide).
-PRESENCE_POWER = 1.0
+#: the other classes; 0: the pixels alone decide). 0: on 80 CCP train photos 1 lost presence accuracy
+#: (0.865 -> 0.853) and layout (0.863 -> 0.838) with the head's parser at 320 x 224 (docs/parser.md).
+PRESENCE_POWER = 0.0
 #: Of two lower garments (skirt / pant) the smaller is merged into the larger below this area ratio.
 MERGE_BELOW = 0.35
 #: Guided filter radius (fraction of the person's box height) and regulariser (guide in 0..1).
