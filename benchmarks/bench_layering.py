@@ -82,8 +82,6 @@ def main() -> int:
                     row[level] = {"crossing_edges": n, "share": round(n / max(total, 1), 4), "edges": total}
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    print("| person | inner -> outer | coarse: crossing edges (share) | final: crossing edges (share) |")
-    print("|---|---|---|---|")
     for level in ("coarse", "final"):
         pairs: dict[str, list[float]] = {}
         for r in rows:
@@ -92,6 +90,8 @@ def main() -> int:
         for k, v in pairs.items():
             print(f"{level} {k}: {len(v)} outfits, crossing share median {np.median(v):.4f}, max {max(v):.4f}, "
                   f"with any crossing {sum(x > 0 for x in v)}")
+    print("| person | inner -> outer | coarse: crossing edges (share) | final: crossing edges (share) |")
+    print("|---|---|---|---|")
     for r in rows:
         cells = [f"{r[k]['crossing_edges']} ({r[k]['share']:.3f})" if k in r else "-" for k in ("coarse", "final")]
         print(f"| {Path(r['person']).parent.name}/{Path(r['person']).name} | {r['inner']} -> {r['outer']} | "

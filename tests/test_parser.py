@@ -140,8 +140,8 @@ def test_loss_is_small_for_right_logits_and_ignores_unclear():
             super().__init__()
             self.logits = logits
 
-        def forward(self, x):
-            return self.logits
+        def logits_and_presence(self, x, pose=None):
+            return self.logits, None
 
     good = torch.nn.functional.one_hot(target.clamp_max(9), 10).permute(0, 3, 1, 2).float() * 30
     bad = torch.roll(good, 1, dims=1)

@@ -195,11 +195,14 @@ def run_parser(args: argparse.Namespace) -> int:
     if args.input_size:
         try:
             h, w = (int(t) for t in args.input_size.lower().split("x"))
+        except ValueError:
+            print(f"garverse train parser: --input-size {args.input_size}: give HxW, e.g. 384x256", file=sys.stderr)
+            return 2
+        try:
             presets = {k: dataclasses.replace(v, model=dataclasses.replace(v.model, input_height=h, input_width=w))
                        for k, v in presets.items()}
-        except ValueError as exc:
-            print(f"garverse train parser: --input-size {args.input_size}: {exc}" if "multiple" in str(exc) else
-                  f"garverse train parser: --input-size {args.input_size}: give HxW, e.g. 384x256", file=sys.stderr)
+        except ValueError as exc:  # ParserConfig's own check (multiples of 32)
+            print(f"garverse train parser: --input-size {args.input_size}: {exc}", file=sys.stderr)
             return 2
     return _run(args, presets, train_parser, synthetic=args.synthetic, init=args.init)
 

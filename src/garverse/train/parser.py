@@ -415,11 +415,11 @@ def class_weights(labels: Sequence[np.ndarray], power: float) -> torch.Tensor:
 #: A class is present in a crop (:func:`presence_targets`) when it covers at least this fraction of
 #: the crop's labelled person pixels (every label but background and ignored): garment slivers
 #: below it (a top's collar under a coat) are no garment a reader would name.
-PRESENCE_MIN_FRACTION = 0.01
+PRESENCE_TARGET_MIN_FRACTION = 0.01
 
 
 def presence_targets(labels: torch.Tensor, num_classes: int = len(PARSER_CLASSES)) -> torch.Tensor:
-    """(B, C) float 0/1: which classes each (B, H, W) label crop holds (:data:`PRESENCE_MIN_FRACTION`
+    """(B, C) float 0/1: which classes each (B, H, W) label crop holds (:data:`PRESENCE_TARGET_MIN_FRACTION`
     of its person pixels; background: any background pixel)."""
     b = labels.shape[0]
     flat = labels.reshape(b, -1).long()
@@ -427,23 +427,17 @@ def presence_targets(labels: torch.Tensor, num_classes: int = len(PARSER_CLASSES
     counts.scatter_add_(1, flat.clamp_max(num_classes), torch.ones_like(flat, dtype=torch.float32))
     counts = counts[:, :num_classes]  # the last column gathered the ignored pixels
     person = counts[:, 1:].sum(1, keepdim=True)
-    out = (counts >= PRESENCE_MIN_FRACTION * person.clamp_min(1.0)) & (counts > 0)
+    out = (counts >= PRESENCE_TARGET_MIN_FRACTION * person.clamp_min(1.0)) & (counts > 0)
     out[:, 0] = counts[:, 0] > 0
     return out.float()
 
 
-def parser_logits(model: GarmentParser, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
-    """The model's logits of a collated batch, with its pose maps (the ``pose_<key>`` entries of
-    :class:`ParserDataset` samples) when it has them."""
-    return parser_outputs(model, batch)[0]
-
-
 def parser_outputs(model: GarmentParser, batch: Mapping[str, torch.Tensor]
                    ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """(pixel logits, presence logits or None) of a collated batch (:func:`parser_logits`)."""
+    """The model's (pixel logits, presence logits or None) of a collated batch
+    (``GarmentParser.logits_and_presence``), with its pose maps (the ``pose_<key>`` entries of
+    :class:`ParserDataset` samples) when it has them."""
     pose = {k[5:]: v for k, v in batch.items() if k.startswith("pose_")}
-    if not hasattr(model, "logits_and_presence"):  # any module giving pixel logits (tests' stand-ins)
-        return (model(batch["image"], pose) if pose else model(batch["image"])), None
     return model.logits_and_presence(batch["image"], pose if pose else None)
 
 
