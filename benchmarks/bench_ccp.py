@@ -4,7 +4,7 @@ and whether its category matches the labels.
 
     .venv/bin/python benchmarks/bench_ccp.py [--limit 90] [--out /tmp/garverse_bench_ccp] [--no-fit]
         [--level coarse|fine] [--registration full|quick|refine] [--body-weight W] [--split val|train]
-        [--no-free-form] [--body-deep-weight W] [--layering sheet|vertex] [--no-covered-hidden]
+        [--no-free-form] [--body-deep-weight W] [--layering body|sheet|vertex] [--no-covered-hidden]
         [--no-shown-under]
 
 The last four are session 14's settings of the fit and the layering (docs/silhouette.md, "The
@@ -68,7 +68,7 @@ def main() -> None:
                     help="the silhouette fit's w_body (default: the shipped config's; 0: no body term)")
     ap.add_argument("--body-deep-weight", type=float, default=None,
                     help="the silhouette fit's w_deep (default: the shipped config's; 0: off)")
-    ap.add_argument("--layering", choices=("sheet", "vertex"), default=None,
+    ap.add_argument("--layering", choices=("body", "sheet", "vertex"), default=None,
                     help="how outer garments are laid over inner ones (default: the shipped config's)")
     ap.add_argument("--no-shown-under", action="store_true",
                     help="the silhouette fit lets a garment cover where garments worn under it are seen, "

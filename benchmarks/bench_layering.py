@@ -8,9 +8,8 @@ shows through the outer one (a top's pink patches through a coat in ``views.png`
 pair, for the coarse (``<category>_coarse.ply``, when the fine level ran) and the final garments:
 crossing edges, their share of the inner garment's edges, and the inner garment's edges in all.
 
-Ray casting is open3d's ``RaycastingScene`` (Embree): each edge a -> b is a ray from a with
-direction b - a, crossing when the first hit lies at t <= 1 (t > 1e-9, so an edge touching the
-outer surface at a is not counted twice). Well-layered garments read 0; two surfaces that cross
+The count is ``geometry.collision.crossing_edges`` (open3d's ray casting; tests/test_layering.py
+counts a sheet crossed by a plane by hand). Well-layered garments read 0; two surfaces that cross
 along a curve read about its length over the edge length.
 
     .venv/bin/python benchmarks/bench_layering.py OUT_DIR [OUT_DIR ...]
@@ -28,23 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def crossing_edges(inner_vertices: np.ndarray, inner_faces: np.ndarray, outer_vertices: np.ndarray,
-                   outer_faces: np.ndarray) -> tuple[int, int]:
-    """(edges of the inner mesh that cross the outer mesh's surface, edges of the inner mesh)."""
-    import open3d as o3d
-
-    from garverse.geometry.topology import unique_edges
-
-    e = unique_edges(np.asarray(inner_faces))
-    a = np.asarray(inner_vertices, np.float32)[e[:, 0]]
-    b = np.asarray(inner_vertices, np.float32)[e[:, 1]]
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(outer_vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(outer_faces, np.uint32)))
-    rays = o3d.core.Tensor(np.concatenate([a, b - a], 1).astype(np.float32))
-    t = scene.cast_rays(rays)["t_hit"].numpy()
-    return int(((t <= 1.0) & (t > 1e-9)).sum()), len(e)
+from garverse.geometry.collision import crossing_edges
 
 
 def person_dirs(roots: list[str]) -> list[Path]:

@@ -182,13 +182,22 @@ def layer_over(outer_vertices: np.ndarray, inner_vertices: np.ndarray, inner_fac
     return _push_over(start + smooth, inner_vertices, inner_faces, margin, reach)
 
 
-def wear_in_order(posed: list[np.ndarray], faces: list[np.ndarray], layering: str = "vertex") -> list[np.ndarray]:
+def wear_in_order(posed: list[np.ndarray], faces: list[np.ndarray], layering: str = "vertex",
+                  body: tuple[np.ndarray, np.ndarray] | None = None) -> list[np.ndarray]:
     """An outfit's posed garments, innermost first, each laid over those before it
-    (:func:`layer_over`, per vertex or, ``layering="sheet"``, as a sheet over its own faces): the
+    (:func:`layer_over`, per vertex or, ``layering="sheet"``, as a sheet over its own faces; or,
+    ``layering="body"``, along the posed ``body``'s normals, ``garment.layering.wear_on_body``): the
     final (N_k, 3) float64 vertices of each garment, in the same order. The coarse and the fine
-    level both wear their garments through this."""
-    if layering not in ("vertex", "sheet"):
-        raise ValueError(f"layering must be 'vertex' or 'sheet', got {layering!r}")
+    level both wear their garments through this. ``body``: (vertices, faces) of the posed body,
+    needed by "body"."""
+    if layering not in ("vertex", "sheet", "body"):
+        raise ValueError(f"layering must be 'vertex', 'sheet' or 'body', got {layering!r}")
+    if layering == "body":
+        if body is None:
+            raise ValueError("layering 'body' needs the posed body (vertices, faces)")
+        from garverse.garment.layering import wear_on_body
+
+        return wear_on_body(posed, faces, body[0], body[1])
     worn: list[np.ndarray] = []
     for k, (x, f) in enumerate(zip(posed, faces)):
         x = np.asarray(x, dtype=np.float64)

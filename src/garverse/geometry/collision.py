@@ -39,7 +39,7 @@ DIRECTION_FROM_FACE_BELOW_M = 1e-7
 
 
 def _closest_on_body(points: np.ndarray, v: np.ndarray, f: np.ndarray,
-                     is_inside: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     is_inside: np.ndarray, tree=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(distance (N,), closest point c (N, 3), outward unit push direction (N, 3)).
 
     The direction is the gradient of the signed distance: (p - c)/|p - c| outside and (c - p)/|p - c|
@@ -52,7 +52,9 @@ def _closest_on_body(points: np.ndarray, v: np.ndarray, f: np.ndarray,
     import igl
 
     p = np.ascontiguousarray(points, dtype=np.float64)
-    d2, face_idx, closest = igl.point_mesh_squared_distance(p, v, f)
+    # ``tree``: an ``igl.AABB`` of (v, f) built once for repeated queries (the same search)
+    d2, face_idx, closest = tree.squared_distance(v, f, p) if tree is not None else \
+        igl.point_mesh_squared_distance(p, v, f)
     closest = np.asarray(closest)
     dist = np.sqrt(np.asarray(d2))
     face_idx = np.asarray(face_idx, dtype=np.int64)
@@ -63,6 +65,35 @@ def _closest_on_body(points: np.ndarray, v: np.ndarray, f: np.ndarray,
     far = dist > DIRECTION_FROM_FACE_BELOW_M
     n[far] = away[far] / dist[far, None]
     return dist, closest, n
+
+
+class BodySurface:
+    """A posed body's surface for repeated queries of :meth:`offsets`: its closest-point tree
+    (``igl.AABB``) is built once, not at every query (a third of a query's time on 10k points)."""
+
+    def __init__(self, body_vertices: np.ndarray, body_faces: np.ndarray):
+        import igl
+
+        self.vertices = np.ascontiguousarray(body_vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(body_faces, dtype=np.int64)
+        self.tree = igl.AABB()
+        self.tree.init(self.vertices, self.faces)
+
+    def offsets(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each point's place over the body: (signed height (N,) [m], > 0 outside, < 0 inside
+        (winding number); closest body point c (N, 3); outward unit direction n (N, 3), the signed
+        distance's gradient (``_closest_on_body``), so that p = c + height * n)."""
+        p = np.ascontiguousarray(points, dtype=np.float64)
+        inside = inside_mask(p, self.vertices, self.faces)
+        dist, closest, direction = _closest_on_body(p, self.vertices, self.faces, inside, self.tree)
+        return np.where(inside, -dist, dist), closest, direction
+
+
+def body_offsets(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`BodySurface.offsets` of one query: (signed height, closest body point, outward unit
+    direction). The frame of ``garment.layering``."""
+    return BodySurface(body_vertices, body_faces).offsets(points)
 
 
 def push_out_of_body(
@@ -235,3 +266,26 @@ def surface_inside_fraction(vertices: np.ndarray, faces: np.ndarray, body_vertic
     samples = face_samples(v, f)
     share = inside_mask(samples, body_vertices, body_faces).reshape(len(f), -1).mean(axis=1)
     return float((area * share).sum() / total)
+
+
+def crossing_edges(inner_vertices: np.ndarray, inner_faces: np.ndarray, outer_vertices: np.ndarray,
+                   outer_faces: np.ndarray) -> tuple[int, int]:
+    """(edges of the inner mesh that cross the outer mesh's surface, edges of the inner mesh): where
+    one garment passes through another, each crossing edge is a piece of their intersection curve.
+
+    Ray casting is open3d's ``RaycastingScene`` (Embree): each edge a -> b is a ray from a with
+    direction b - a, crossing when the first hit lies at t <= 1 (t > 1e-9, so an edge touching the
+    outer surface at a is not counted twice)."""
+    import open3d as o3d
+
+    from garverse.geometry.topology import unique_edges
+
+    e = unique_edges(np.asarray(inner_faces))
+    a = np.asarray(inner_vertices, np.float32)[e[:, 0]]
+    b = np.asarray(inner_vertices, np.float32)[e[:, 1]]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(outer_vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(outer_faces, np.uint32)))
+    rays = o3d.core.Tensor(np.concatenate([a, b - a], 1).astype(np.float32))
+    t = scene.cast_rays(rays)["t_hit"].numpy()
+    return int(((t <= 1.0) & (t > 1e-9)).sum()), len(e)

@@ -425,7 +425,7 @@ def refine_garment(photo_rgb: np.ndarray, masks: tuple[np.ndarray, np.ndarray], 
 WORKER_IMPORTS = ("open3d", "skimage.measure")
 
 
-def refine_person(rec, config: FineConfig, register: Registrar | None, workers: int = 1, layering: str = "vertex"):
+def refine_person(rec, config: FineConfig, register: Registrar | None, workers: int = 1, layering: str = "body"):
     """The fine level of a ``recon.reconstruct.PersonReconstruction`` (its coarse garments): a new
     one whose garments are the fine ones where :func:`refine_garment` succeeded (``level`` "fine",
     ``vertices_coarse`` the coarse garment, ``fine`` the record), collisions with the body resolved
@@ -475,7 +475,7 @@ def refine_person(rec, config: FineConfig, register: Registrar | None, workers: 
     # refined garments (out of the body) are worn in order over the others' final meshes
     t = time.perf_counter()
     meshes = [lifted if fine is not None else g.vertices_posed for g, (fine, _, lifted) in zip(rec.garments, refined)]
-    meshes = wear_in_order(meshes, [g.faces for g in rec.garments], layering)
+    meshes = wear_in_order(meshes, [g.faces for g in rec.garments], layering, (rec.body_vertices_posed, body_faces))
     timings["fine.layering"] = time.perf_counter() - t
     garments = []
     for g, posed, (fine, reason, _) in zip(rec.garments, meshes, refined):

@@ -104,11 +104,14 @@ class ReconstructConfig:
     (else the coarse level, with the reason in report.json); ``"coarse"``: stop at the coarse level."""
     fine: FineConfig = field(default_factory=FineConfig)
     """The fine level's models and settings."""
-    layering: Literal["sheet", "vertex"] = "vertex"
-    """How an outer garment is laid over the ones under it (``garment.posing.layer_over``): "vertex"
-    (each vertex on its own) or "sheet" (the pushes spread smoothly over its faces; tried in session
-    14: fewer flaps on three-layer outfits, but 0.003 lower own-category IoU and more area inside
-    the body on CCP train photos, docs/silhouette.md)."""
+    layering: Literal["body", "sheet", "vertex"] = "body"
+    """How an outfit's garments are layered (``garment.posing.wear_in_order``): "body" (along the
+    body's normals, the hidden parts moved under the garments over them, ``garment.layering``;
+    session 21: a top's edges through its coat 8 % -> 2.7 % on CCP val photos at the same IoU,
+    docs/reconstruction.md), "vertex" (the outer garment's vertices pushed off the closest inner
+    face, each on its own; before session 21) or "sheet" (those pushes spread smoothly over its
+    faces; tried in session 14: fewer flaps on three-layer outfits, but 0.003 lower own-category
+    IoU and more area inside the body on CCP train photos, docs/silhouette.md)."""
     workers: int = 2
     """Processes working on a person's garments at once, at both levels (forked,
     ``core.parallel.map_forked``; capped by the CPUs; 1: one after the other in this process; the
@@ -269,7 +272,7 @@ def reconstruct_person(res: BodyStageResult, config: ReconstructConfig = Reconst
     # each garment on its own core (``config.workers`` forked workers), then worn in order
     done = map_forked(coarse_garment, guesses, config.workers)
     t = time.perf_counter()
-    worn = wear_in_order([d[1] for d in done], [d[2] for d in done], config.layering)
+    worn = wear_in_order([d[1] for d in done], [d[2] for d in done], config.layering, (body_posed, body.faces))
     timings["layering"] = time.perf_counter() - t
     garments: list[ReconstructedGarment] = []
     for g, posed, (g_tpose, _, faces, tr, coefficients, source, fit, skipped, fit_s, seconds) in zip(guesses, worn,
