@@ -45,6 +45,8 @@ import numpy as np
 
 from garverse.geometry.collision import BodySurface
 
+#: Gap [m] kept between a garment and the one under it (both layerings, ``garment.posing``).
+LAYER_MARGIN_M = 0.004
 #: Weight of a pushed vertex's own move against the smoothness of the moves along its edges.
 PUSH_WEIGHT = 10.0
 #: ... and of a vertex not pushed staying where it is: the moves spread over ~3 edges around.
@@ -55,9 +57,8 @@ STAY_WEIGHT = 0.1
 class BodyLayeringConfig:
     """Settings of :func:`wear_on_body`."""
 
-    margin_m: float = 0.004
-    """Gap kept between a garment and the one under it, along the body's normal (as
-    ``garment.posing.LAYER_MARGIN_M``)."""
+    margin_m: float = LAYER_MARGIN_M
+    """Gap kept between a garment and the one under it, along the body's normal."""
     floor_m: float = 0.002
     """Lowest height over the skin a garment is pulled down to (points already lower stay)."""
     rounds: int = 3
@@ -89,13 +90,13 @@ def _first_hit(scene, origins: np.ndarray, directions: np.ndarray) -> np.ndarray
     return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
 
 
-def _spread(need: np.ndarray, faces: np.ndarray, moved: np.ndarray) -> np.ndarray:
-    """The moves ``need`` (N,) along the normals spread smoothly over the mesh, keeping at least each
-    vertex's own (same sign as ``need``; one sign per call)."""
+def _spread(need: np.ndarray, faces: np.ndarray, moved: np.ndarray, down: bool) -> np.ndarray:
+    """The moves ``need`` (N,) along the normals (all <= 0 when ``down``, else all >= 0) spread
+    smoothly over the mesh, keeping at least each vertex's own."""
     from garverse.geometry.topology import screened_smooth
 
     smooth = screened_smooth(need, faces, np.where(moved, PUSH_WEIGHT, STAY_WEIGHT))
-    return np.minimum(smooth, need) if need.min() < 0 else np.maximum(smooth, need)
+    return np.minimum(smooth, need) if down else np.maximum(smooth, need)
 
 
 def clamp_under(vertices: np.ndarray, faces: np.ndarray, over: list[tuple[np.ndarray, np.ndarray]],
@@ -131,7 +132,7 @@ def clamp_under(vertices: np.ndarray, faces: np.ndarray, over: list[tuple[np.nda
         moved = need < 0
         if not moved.any():
             break
-        move = np.maximum(_spread(need, faces, moved), np.minimum(floor - h, 0.0))
+        move = np.maximum(_spread(need, faces, moved, down=True), np.minimum(floor - h, 0.0))
         x += move[:, None] * n
     return x
 
@@ -153,7 +154,7 @@ def push_over(vertices: np.ndarray, faces: np.ndarray, under: list[tuple[np.ndar
         moved = need > 1e-9
         if not moved.any():
             break
-        x += _spread(np.where(moved, need, 0.0), faces, moved)[:, None] * n
+        x += _spread(np.where(moved, need, 0.0), faces, moved, down=False)[:, None] * n
     return x
 
 
@@ -174,4 +175,4 @@ def wear_on_body(posed: list[np.ndarray], faces: list[np.ndarray], body_vertices
     return worn
 
 
-__all__ = ["BodyLayeringConfig", "PUSH_WEIGHT", "STAY_WEIGHT", "clamp_under", "push_over", "wear_on_body"]
+__all__ = ["BodyLayeringConfig", "LAYER_MARGIN_M", "PUSH_WEIGHT", "STAY_WEIGHT", "clamp_under", "push_over", "wear_on_body"]

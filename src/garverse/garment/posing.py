@@ -18,6 +18,7 @@ import torch
 
 from garverse.garment.bodyfit import BodyContext, mean_body_context
 from garverse.garment.compose import compose_fine
+from garverse.garment.layering import LAYER_MARGIN_M
 from garverse.garment.program import enforce_clearance
 from garverse.garment.skinning import SkinningTransfer, transfer_skinning
 
@@ -107,8 +108,6 @@ def resolve_collisions(vertices: np.ndarray, body_vertices: np.ndarray, body_fac
     return push_faces_out_of_body(vertices, faces, body_vertices, body_faces, margin)
 
 
-#: Gap [m] kept between an outer garment and the garment under it.
-LAYER_MARGIN_M = 0.004
 
 
 #: Layering with the outer garment's faces: weight of a pushed vertex's own push against the
