@@ -116,6 +116,22 @@ def test_a_coat_on_the_skin_is_lifted_over_the_top_at_its_floor():
     assert _crossings(worn[0], top[1], worn[1], coat[1]) == 0
 
 
+def test_push_over_clears_the_outermost_garment_under_it():
+    """A coat (radius 0.11) over trousers (0.105) and a top 2.5 mm over the coat (0.1125, within the
+    margin: what the up pass of the top leaves where the coat lies low): the ray's first hit is the
+    trousers, under the coat already; the coat must still go over the top, to 0.1125 + margin."""
+    from garverse.garment.layering import BodyLayeringConfig, push_over
+    from garverse.geometry.collision import BodySurface
+
+    bv, bf = _body()
+    cfg = BodyLayeringConfig()
+    coat = _cap(0.11, 0.3)
+    out = push_over(coat[0], coat[1], [_cap(0.105, 0.0), _cap(0.1125, 0.0)], BodySurface(bv, bf), cfg)
+    centre = coat[0][:, 2] / 0.11 > 0.5
+    np.testing.assert_allclose(_radius(out)[centre], 0.1125 + cfg.margin_m, atol=1e-3)
+    assert np.all(_radius(out) >= 0.1125 + cfg.margin_m - 1e-3)
+
+
 def test_three_layers_come_in_order_a_margin_apart():
     """Trousers, top and coat over the same place, in the wrong order of radii: each ends a margin
     under the one over it (the coat, outermost, stays)."""

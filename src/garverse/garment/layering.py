@@ -19,7 +19,8 @@ each at least ``margin`` over the one below. Two passes, as a tailor would dress
    garment stays.
 2. **Up** (:func:`push_over`), outermost garment last: a point of a garment whose ray meets a
    garment under it at t > h - margin (the under garment at its floor where the outer one lies on
-   the skin) goes up to t + margin.
+   the skin) goes up to t + margin, the largest such t over the garments under it (each garment's
+   first hit).
 
 Each pass spreads its moves smoothly over the garment's edges (the screened Laplace solve of
 ``geometry.topology.screened_smooth``, pushed vertices weighted :data:`PUSH_WEIGHT`, the rest
@@ -144,13 +145,18 @@ def push_over(vertices: np.ndarray, faces: np.ndarray, under: list[tuple[np.ndar
     x = np.array(vertices, dtype=np.float64, copy=True)
     if not under:
         return x
-    scene = _scene(under)
+    # one scene per garment under it: the ray's first hit of all of them together would be the
+    # innermost (trousers at their floor), while the point must clear the outermost (the top over
+    # them; CCP val 0771, dress + top + coat: the coat stayed under the top, 3,286 crossing edges)
+    scenes = [_scene([g]) for g in under]
     m = config.margin_m
     for _ in range(config.rounds):
         h, c, n = body.offsets(x)
-        t = _first_hit(scene, c, n)
-        # an under garment met above h - margin (t = inf: none) lifts the point to t + margin
-        need = np.where(t < h + m, np.maximum(t + m - h, 0.0), 0.0)
+        need = np.zeros(len(x))
+        for scene in scenes:
+            t = _first_hit(scene, c, n)
+            # a garment under it met above h - margin (t = inf: none) lifts the point to t + margin
+            need = np.maximum(need, np.where(t < h + m, t + m - h, 0.0))
         moved = need > 1e-9
         if not moved.any():
             break
