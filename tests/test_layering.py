@@ -43,13 +43,13 @@ def _crossings(inner_v, inner_f, outer_v, outer_f) -> int:
     return crossing_edges(inner_v, inner_f, outer_v, outer_f)[0]
 
 
-def test_body_offsets_are_heights_over_the_skin():
-    from garverse.geometry.collision import body_offsets
+def test_body_surface_offsets_are_heights_over_the_skin():
+    from garverse.geometry.collision import BodySurface
 
     bv, bf = _body()
     u = bv[:5] / BODY_R
     p = np.concatenate([u * 0.13, u * 0.095])
-    h, c, n = body_offsets(p, bv, bf)
+    h, c, n = BodySurface(bv, bf).offsets(p)
     np.testing.assert_allclose(h[:5], 0.03, atol=1e-9)  # outside: the vertex is the closest point
     np.testing.assert_allclose(c[:5], bv[:5], atol=1e-9)
     np.testing.assert_allclose(n[:5], u, atol=1e-9)

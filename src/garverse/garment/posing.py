@@ -108,8 +108,6 @@ def resolve_collisions(vertices: np.ndarray, body_vertices: np.ndarray, body_fac
     return push_faces_out_of_body(vertices, faces, body_vertices, body_faces, margin)
 
 
-
-
 #: Layering with the outer garment's faces: weight of a pushed vertex's own push against the
 #: smoothness of the displacement along its edges (:func:`layer_over`).
 LAYER_PUSH_WEIGHT = 10.0

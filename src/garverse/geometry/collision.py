@@ -82,18 +82,12 @@ class BodySurface:
     def offsets(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Each point's place over the body: (signed height (N,) [m], > 0 outside, < 0 inside
         (winding number); closest body point c (N, 3); outward unit direction n (N, 3), the signed
-        distance's gradient (``_closest_on_body``), so that p = c + height * n)."""
+        distance's gradient (``_closest_on_body``), so that p = c + height * n). The frame of
+        ``garment.layering``."""
         p = np.ascontiguousarray(points, dtype=np.float64)
         inside = inside_mask(p, self.vertices, self.faces)
         dist, closest, direction = _closest_on_body(p, self.vertices, self.faces, inside, self.tree)
         return np.where(inside, -dist, dist), closest, direction
-
-
-def body_offsets(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:meth:`BodySurface.offsets` of one query: (signed height, closest body point, outward unit
-    direction). The frame of ``garment.layering``."""
-    return BodySurface(body_vertices, body_faces).offsets(points)
 
 
 def push_out_of_body(
